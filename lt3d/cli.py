@@ -1,0 +1,169 @@
+"""The ``lt3d`` command line. Each command calls one library function; logging is set up here."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.table import Table
+
+from lt3d.errors import LT3DError
+
+app = typer.Typer(
+    name="lt3d",
+    help="Long-Tailed 3D Detection: ingest, detect, fuse, evaluate and report.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+ingest_app = typer.Typer(help="Ingest a dataset into the store.", no_args_is_help=True)
+app.add_typer(ingest_app, name="ingest")
+
+console = Console()
+err_console = Console(stderr=True)
+
+StoreOpt = Annotated[
+    Path | None,
+    typer.Option("--store", help="Store root (default: $LT3D_STORE, else ./data)."),
+]
+
+
+def configure_environment() -> None:
+    """The one place where process-wide settings are made (logging now; Prefect later)."""
+    level = os.environ.get("LT3D_LOG_LEVEL", "INFO").upper()
+    logging.basicConfig(
+        level=level,
+        format="%(message)s",
+        handlers=[RichHandler(console=err_console, show_path=False, show_time=False)],
+        force=True,
+    )
+
+
+@app.callback()
+def _main() -> None:
+    configure_environment()
+
+
+def _fail(exc: Exception) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    return typer.Exit(code=2)
+
+
+@app.command()
+def synth(
+    dataroot: Annotated[Path, typer.Argument(help="Where to write the nuScenes-format dataset.")],
+    scenes: Annotated[int, typer.Option(help="Number of scenes.")] = 10,
+    samples_per_scene: Annotated[int, typer.Option(help="Key frames per scene.")] = 20,
+    seed: Annotated[int, typer.Option(help="Random seed (same seed, same bytes).")] = 0,
+) -> None:
+    """Write the synthetic nuScenes-format world (tables, LiDAR sweeps, camera images)."""
+    from lt3d.synth import generate
+
+    try:
+        summary = generate(dataroot, scenes=scenes, samples_per_scene=samples_per_scene, seed=seed)
+    except (LT3DError, ValueError) as exc:
+        raise _fail(exc) from None
+    counts = summary.get("counts", {})
+    console.print(
+        f"synthetic world (simulated) written to {dataroot}: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()) if isinstance(v, int))
+    )
+
+
+@ingest_app.command("nuscenes")
+def ingest_nuscenes_cmd(
+    dataroot: Annotated[Path, typer.Argument(help="nuScenes dataset root.")],
+    version: Annotated[
+        str, typer.Option(help="Table folder: v1.0-mini, v1.0-trainval or v1.0-test.")
+    ] = "v1.0-mini",
+    store: StoreOpt = None,
+    name: Annotated[
+        str | None, typer.Option(help="Dataset name in the store (default nuscenes-<version>).")
+    ] = None,
+    splits: Annotated[
+        Path | None,
+        typer.Option(help='Split lists JSON {"splits": {name: [scene names]}} (default official).'),
+    ] = None,
+    check_files: Annotated[
+        bool, typer.Option("--check-files", help="Also check that every sensor file exists.")
+    ] = False,
+) -> None:
+    """Ingest nuScenes v1.0 tables into the store as Parquet."""
+    from lt3d.data import SplitLists
+    from lt3d.io.ingest.nuscenes import ingest_nuscenes
+
+    try:
+        split_lists = None
+        if splits is not None:
+            try:
+                split_lists = SplitLists.from_doc(json.loads(splits.read_text()))
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+                raise LT3DError(f"{splits}: expected a split-lists JSON file ({exc})") from None
+        result = ingest_nuscenes(
+            dataroot, version, store, name=name, splits=split_lists, check_files=check_files
+        )
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    console.print(
+        f"ingested {result.name} into {result.path}: "
+        + ", ".join(f"{k} {v}" for k, v in result.counts.items())
+    )
+
+
+@app.command()
+def info(
+    dataset: Annotated[str, typer.Argument(help="Dataset name in the store.")],
+    store: StoreOpt = None,
+    taxonomy: Annotated[str, typer.Option(help="Taxonomy to count classes under.")] = (
+        "nuscenes-lt3d"
+    ),
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Summarise a dataset: scenes, samples and class counts per group and split."""
+    from lt3d.io.store import Store
+    from lt3d.io.summary import summarize
+
+    try:
+        ds = Store(store).open_dataset(dataset)
+        summary = summarize(ds, taxonomy)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    if as_json:
+        console.print_json(json.dumps(summary.as_dict()))
+        return
+    splits = list(summary.splits)
+    t = Table(title=f"{ds.name}  (fingerprint {ds.fingerprint[:12]})")
+    t.add_column("split")
+    for c in ("scenes", "samples", "annotations"):
+        t.add_column(c, justify="right")
+    for s, v in summary.splits.items():
+        t.add_row(s, str(v["scenes"]), str(v["samples"]), str(v["annotations"]))
+    console.print(t)
+    ct = Table(title=f"annotations per class ({summary.taxonomy})")
+    ct.add_column("group")
+    ct.add_column("class")
+    for s in splits:
+        ct.add_column(s, justify="right")
+    by_class: dict[str, dict[str, int]] = {}
+    groups: dict[str, str | None] = {}
+    for cls, grp, split, n in summary.classes:
+        by_class.setdefault(cls, {})[split] = n
+        groups[cls] = grp
+    order = sorted(
+        by_class, key=lambda k: {"Many": 0, "Medium": 1, "Few": 2}.get(groups[k] or "", 3)
+    )
+    for cls in order:
+        ct.add_row(groups[cls] or "-", cls, *(str(by_class[cls].get(s, 0)) for s in splits))
+    console.print(ct)
+    if summary.unmapped:
+        console.print(
+            "not mapped to a class: " + ", ".join(f"{k} {v}" for k, v in summary.unmapped.items())
+        )
+    warnings = ds.manifest.get("warnings") or {}
+    if warnings:
+        console.print(f"ingestion warnings: {json.dumps(warnings, sort_keys=True)}")

@@ -1,0 +1,1 @@
+"""Storage: Parquet schemas, validated atomic reads and writes, the store, dataset ingestion."""
