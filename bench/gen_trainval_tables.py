@@ -3,7 +3,8 @@
 Writes ``DATAROOT/<version>/*.json`` (the 13 tables that ``NuScenes()`` loads, as JSON arrays of
 objects in the ``json.dump(..., indent=0)`` layout of the real files) and one placeholder PNG per
 map under ``DATAROOT/maps/`` (the devkit asserts that the map files exist; it never reads them at
-load time). No sensor files are written: this is a table-only set for ingestion benchmarks.
+load time), and ``DATAROOT/gen_stats.json`` (rows and bytes per table) when done. No sensor files
+are written: this is a table-only set for ingestion benchmarks.
 
 Defaults give the trainval scale: 850 scenes (the names of the nuScenes train+val splits), about
 40 samples a scene (~34k samples), about 35 annotations a sample (~1.2M sample_annotation rows),
@@ -750,7 +751,7 @@ def main(argv: list[str] | None = None) -> int:
         f"(default {BASE_SWEEPS}: lidar 9, each camera 5, each radar 5.5)",
     )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--stats-json", type=Path, help="also write the row/byte counts here")
+    ap.add_argument("--stats-json", type=Path, help="also write gen_stats.json here")
     ap.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.scenes < 1 or args.samples_per_scene < 1 or args.sweeps_per_sample < 0:
@@ -764,6 +765,8 @@ def main(argv: list[str] | None = None) -> int:
         version=args.version,
     )
     stats = generate(args.dataroot, cfg, verbose=not args.quiet)
+    # Written last: its presence marks a complete set (bench/ingest_vs_devkit.py caches on it).
+    (args.dataroot / "gen_stats.json").write_text(json.dumps(stats, indent=2))
     if args.stats_json:
         args.stats_json.write_text(json.dumps(stats, indent=2))
     if not args.quiet:

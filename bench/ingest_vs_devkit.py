@@ -99,18 +99,15 @@ def cached_dataroot(args: argparse.Namespace) -> tuple[Path, dict[str, Any]]:
             print(f"removing stale cached set {old}")
             shutil.rmtree(old)
     print(f"generating table set into {root} ...", flush=True)
-    tmp_stats = root.with_name(root.name + ".stats.tmp")
     cmd = [
-        sys.executable, str(GEN), str(root), "-q", "--stats-json", str(tmp_stats),
+        sys.executable, str(GEN), str(root), "-q",
         "--version", args.version, "--scenes", str(args.scenes),
         "--samples-per-scene", str(args.samples_per_scene),
         "--anns-per-sample", str(args.anns_per_sample),
         "--sweeps-per-sample", str(args.sweeps_per_sample), "--seed", str(args.seed),
     ]  # fmt: skip
-    subprocess.run(cmd, check=True)
-    stats = json.loads(tmp_stats.read_text())
-    stats_path.write_text(json.dumps(stats, indent=2))  # written last: marks a complete set
-    tmp_stats.unlink()
+    subprocess.run(cmd, check=True)  # writes root/gen_stats.json last
+    stats = json.loads(stats_path.read_text())
     print(f"generated in {stats['seconds']:.1f}s")
     return root, stats
 

@@ -481,8 +481,9 @@ def ingest_nuscenes(
             con.close()
         shutil.rmtree(staging / ".duckdb_tmp", ignore_errors=True)
         if check_files:
-            for table in ("sensors", "sweeps"):
-                check_sensor_files(dataroot, staging / f"{table}.parquet", table)
+            check_sensor_files(
+                dataroot, [(staging / f"{t}.parquet", t) for t in ("sensors", "sweeps")]
+            )
         digests = {t: file_digest(staging / f"{t}.parquet") for t in DATASET_TABLES}
         fingerprint = _fingerprint(digests)
         manifest = {
@@ -505,8 +506,8 @@ def ingest_nuscenes(
     return IngestResult(name, store.dataset_path(name), counts, warnings, fingerprint)
 
 
-def check_sensor_files(dataroot: Path, table_path: Path, table: str) -> int:
-    """Check that every ``file_path`` of a sensors/sweeps table is a file inside ``dataroot``.
+def check_sensor_files(dataroot: Path, tables: list[tuple[Path, str]]) -> int:
+    """Check that every ``file_path`` of sensors/sweeps tables is a file inside ``dataroot``.
 
     Symbolic links are resolved: a path that resolves outside the root is refused.
 
@@ -517,10 +518,14 @@ def check_sensor_files(dataroot: Path, table_path: Path, table: str) -> int:
         InputError: a file is missing or escapes the root (naming the first and the count).
     """
     root = dataroot.resolve()
-    tab = read_table(table_path, table, columns=["sample_data_token", "file_path"])
-    tokens = tab.column("sample_data_token").to_pylist()
+    tokens: list[str] = []
+    paths: list[str] = []
+    for table_path, table in tables:
+        tab = read_table(table_path, table, columns=["sample_data_token", "file_path"])
+        tokens += tab.column("sample_data_token").to_pylist()
+        paths += tab.column("file_path").to_pylist()
     missing: list[tuple[str, str]] = []
-    for token, rel in zip(tokens, tab.column("file_path").to_pylist(), strict=True):
+    for token, rel in zip(tokens, paths, strict=True):
         full = (root / rel).resolve()
         if not full.is_relative_to(root):
             raise InputError(
