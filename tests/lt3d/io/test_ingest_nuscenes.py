@@ -97,7 +97,6 @@ def test_velocity_exactly_as_devkit(tmp_path: Path, nusc_tables: Callable[[], Ta
     assert (ann[0]["vx_m_per_s"], ann[0]["vy_m_per_s"]) == devkit(0, 1)  # bit-exact
     assert (ann[1]["vx_m_per_s"], ann[1]["vy_m_per_s"]) == devkit(0, 2)  # 2.5 s <= 3 s
     assert math.isnan(ann[2]["vx_m_per_s"]) and math.isnan(ann[2]["vy_m_per_s"])  # 2 s > 1.5 s
-    assert ann[0]["vx_m_per_s"] != 10.0 or True  # value shown for the reader: ~10 m/s
     assert abs(ann[0]["vx_m_per_s"] - 10.0) < 1e-6
 
 
@@ -248,7 +247,7 @@ BAD_CASES: list[tuple[str, Callable[[Tables], None], str, int | None, str | None
     [c[1:] for c in BAD_CASES],
     ids=[c[0] for c in BAD_CASES],
 )
-def test_bad_input(  # noqa: PLR0913
+def test_bad_input(
     tmp_path: Path,
     nusc_tables: Callable[[], Tables],
     mutate: Callable[[Tables], None],
@@ -294,7 +293,7 @@ def test_missing_table(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> Non
     with pytest.raises(InputError, match=r"instance\.json: missing table instance\.json"):
         ingest_nuscenes(root, "v1.0-mini", tmp_path / "store")
     _assert_store_clean(tmp_path / "store")
-    with pytest.raises(InputError, match="no table folder 'v1.0-trainval'"):
+    with pytest.raises(InputError, match=r"no table folder 'v1\.0-trainval'"):
         ingest_nuscenes(root, "v1.0-trainval", tmp_path / "store")
 
 
