@@ -167,3 +167,34 @@ def info(
     warnings = ds.manifest.get("warnings") or {}
     if warnings:
         console.print(f"ingestion warnings: {json.dumps(warnings, sort_keys=True)}")
+
+
+@app.command()
+def evaluate(
+    submission: Annotated[Path, typer.Argument(help="nuScenes detection submission JSON.")],
+    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
+    split: Annotated[str, typer.Option(help="Split to evaluate, e.g. val or mini_val.")],
+    preset: Annotated[str, typer.Option(help="Evaluation preset: nuscenes or lt3d.")] = "lt3d",
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("eval"),
+    store: StoreOpt = None,
+) -> None:
+    """Evaluate a submission: metrics_summary.json, curves and per-box tables for SQL."""
+    from lt3d.metrics.run import run_evaluate
+
+    try:
+        res = run_evaluate(submission, dataset, split, preset, out, store)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    s = res.summary
+    console.print(
+        f"preset {res.preset.name} v{res.preset.version} ({res.preset.config_hash()}): "
+        f"mAP {s['mean_ap']:.4f}  NDS {s['nd_score']:.4f}  ({s['eval_time']:.2f} s)"
+    )
+    if "hierarchy" in s:
+        h = s["hierarchy"]
+        g = s["groups"]
+        console.print(
+            "mAP_H  " + "  ".join(f"{k} {v['mean_ap']:.4f}" for k, v in h.items())
+            + "   groups LCA0  " + "  ".join(f"{k} {g[k]['LCA0']:.4f}" for k in g)
+        )
+    console.print(f"written to {out}")

@@ -224,9 +224,120 @@ DETECTIONS_2D = _schema(
     "2D detections in image pixels",
 )
 
+#: Thresholds of the evaluation tables' per-threshold columns (suffix ``_<d>m``, "." -> "_").
+EVAL_THRESHOLDS = (0.5, 1.0, 2.0, 4.0)
+
+
+def threshold_suffix(d: float) -> str:
+    """Column suffix of a matching threshold: 0.5 -> ``0_5m``."""
+    return f"{float(d)}".replace(".", "_") + "m"
+
+
+EVAL_DETECTIONS = _schema(
+    "eval_detections",
+    [
+        _f("row", _I64, doc="row number, referenced by eval_gt"),
+        _f("sample_token", _STR),
+        _f("detection_index", _I32, doc="position of the box in its sample's submitted list"),
+        _f("class_name", _STR),
+        _f("score", _F64),
+        _f("ego_dist_m", _F64, unit="m", doc="BEV distance to the ego (LIDAR_TOP key frame)"),
+        *[
+            f
+            for d in EVAL_THRESHOLDS
+            for f in (
+                _f(f"tp_{threshold_suffix(d)}", pa.bool_(), doc=f"TP at {d} m (LCA 0)"),
+                _f(
+                    f"gt_token_{threshold_suffix(d)}",
+                    _STR,
+                    nullable=True,
+                    doc=f"matched GT annotation at {d} m (LCA 0)",
+                ),
+                _f(
+                    f"lca1_{threshold_suffix(d)}",
+                    _STR,
+                    nullable=True,
+                    doc=f"TP / ignored / FP at {d} m, LCA 1 (null if not evaluated)",
+                ),
+                _f(
+                    f"lca2_{threshold_suffix(d)}",
+                    _STR,
+                    nullable=True,
+                    doc=f"TP / ignored / FP at {d} m, LCA 2 (null if not evaluated)",
+                ),
+            )
+        ],
+        *[
+            _f(m, _F64, nullable=True, doc=f"{m} of the match at the TP threshold (null if FP)")
+            for m in ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+        ],
+    ],
+    "one row per prediction kept by the evaluation filters",
+)
+
+EVAL_GT = _schema(
+    "eval_gt",
+    [
+        _f("annotation_token", _STR),
+        _f("sample_token", _STR),
+        _f("class_name", _STR),
+        _f("ego_dist_m", _F64, unit="m"),
+        _f("visibility_level", _STR, nullable=True),
+        _f("num_pts", _I64, doc="num_lidar_pts + num_radar_pts"),
+        *[
+            f
+            for d in EVAL_THRESHOLDS
+            for f in (
+                _f(f"matched_{threshold_suffix(d)}", pa.bool_(), doc=f"matched at {d} m (LCA 0)"),
+                _f(
+                    f"pred_row_{threshold_suffix(d)}",
+                    _I64,
+                    nullable=True,
+                    doc=f"eval_detections.row of the matching prediction at {d} m",
+                ),
+            )
+        ],
+    ],
+    "one row per GT box kept by the evaluation filters",
+)
+
+METRICS_DETAILS = _schema(
+    "metrics_details",
+    [
+        _f("class_name", _STR),
+        _f("dist_th_m", _F64, unit="m"),
+        _f("lca", _I32),
+        *[
+            _f(k, pa.list_(_F64, 101), doc="101-point curve over recall 0..1")
+            for k in (
+                "recall",
+                "precision",
+                "confidence",
+                "trans_err",
+                "vel_err",
+                "scale_err",
+                "orient_err",
+                "attr_err",
+            )
+        ],
+    ],
+    "the 101-point curves per class, threshold and LCA level",
+)
+
 TABLES: dict[str, pa.Schema] = {
     s.metadata[b"lt3d.table"].decode(): s
-    for s in (SCENES, SAMPLES, SENSORS, SWEEPS, ANNOTATIONS, DETECTIONS_3D, DETECTIONS_2D)
+    for s in (
+        SCENES,
+        SAMPLES,
+        SENSORS,
+        SWEEPS,
+        ANNOTATIONS,
+        DETECTIONS_3D,
+        DETECTIONS_2D,
+        EVAL_DETECTIONS,
+        EVAL_GT,
+        METRICS_DETAILS,
+    )
 }
 
 

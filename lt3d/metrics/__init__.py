@@ -1,0 +1,1 @@
+"""Evaluation: the official nuScenes metrics and the LT3D protocol (hierarchical mAP_H)."""

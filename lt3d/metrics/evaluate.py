@@ -1,0 +1,229 @@
+"""The detection evaluation: filters, matching, curves and the summary (devkit-exact).
+
+``evaluate_boxes`` is pure (arrays in, results out). It reproduces nuscenes-devkit 1.2.0 for the
+``nuscenes`` preset and the nuscenes-lt3d fork's hierarchy mode for the ``lt3d`` preset (shared
+spec metrics.md sections 1 and 3).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lt3d.metrics.boxes import EvalBoxes, points_in_boxes, yaw_of
+from lt3d.metrics.curves import MetricData, calc_ap, calc_tp, metric_data
+from lt3d.metrics.inputs import SplitGT
+from lt3d.metrics.matching import IGNORED, TP, greedy_match, processing_order
+from lt3d.metrics.presets import EvalPreset
+from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
+
+GROUP_NAMES = ("Many", "Medium", "Few")
+# The devkit's TP_METRICS order (data_classes.py / constants.py).
+_TP_ORDER = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+
+
+def filter_boxes(boxes: EvalBoxes, racks: EvalBoxes, preset: EvalPreset) -> NDArrayBool:
+    """The devkit's ``filter_eval_boxes``: which boxes are kept.
+
+    Kept iff ``ego_dist < class_range[class]`` (strict), ``num_pts != 0`` (predictions carry
+    -1), and, for the bike-rack classes, the centre is in no bike rack of the sample.
+    """
+    ranges = np.array([preset.tax.range_m(c) for c in preset.class_names])
+    keep = boxes.ego_dist < ranges[boxes.cls]
+    keep &= boxes.num_pts != 0
+    rack_cls = [preset.class_names.index(c) for c in preset.bike_rack_classes
+                if c in preset.class_names]
+    bikes = np.nonzero(np.isin(boxes.cls, rack_cls) & keep)[0]
+    if len(bikes) and len(racks):
+        # All (bike, rack) pairs within a sample.
+        order = np.argsort(racks.sample, kind="stable")
+        rs = racks.sample[order]
+        lo = np.searchsorted(rs, boxes.sample[bikes], side="left")
+        hi = np.searchsorted(rs, boxes.sample[bikes], side="right")
+        counts = hi - lo
+        if counts.sum():
+            bike_rep = np.repeat(bikes, counts)
+            rack_idx = order[np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])]
+            inside = points_in_boxes(boxes.xyz[bike_rep], racks.xyz[rack_idx],
+                                     racks.wlh[rack_idx], racks.quat[rack_idx])
+            keep[np.unique(bike_rep[inside])] = False
+    return np.asarray(keep, dtype=np.bool_)
+
+
+def _angle_diff(x: NDArrayF64, y: NDArrayF64, period: NDArrayF64) -> NDArrayF64:
+    diff = np.mod(x - y + period / 2, period) - period / 2
+    return np.asarray(np.where(diff > np.pi, diff - 2 * np.pi, diff), dtype=np.float64)
+
+
+def tp_errors(pred: EvalBoxes, gt: EvalBoxes, p: NDArrayI64, g: NDArrayI64, dist: NDArrayF64,
+              period: float) -> dict[str, NDArrayF64]:
+    """The five TP errors of matched pairs (pred rows ``p``, GT rows ``g``), devkit formulas."""
+    dv = pred.vel[p] - gt.vel[g]
+    sa, sr = gt.wlh[g], pred.wlh[p]
+    mn = np.minimum(sa, sr)
+    vol_a = sa[:, 0] * sa[:, 1] * sa[:, 2]
+    vol_r = sr[:, 0] * sr[:, 1] * sr[:, 2]
+    inter = mn[:, 0] * mn[:, 1] * mn[:, 2]
+    iou = inter / (vol_a + vol_r - inter)
+    per = np.full(len(p), period)
+    orient = np.abs(_angle_diff(yaw_of(gt.quat[g]), yaw_of(pred.quat[p]), per))
+    ga, pa_ = gt.attr[g], pred.attr[p]
+    acc = np.where(ga < 0, np.nan, (ga == pa_).astype(float))
+    return {
+        "trans_err": dist,
+        "vel_err": np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1]),
+        "scale_err": 1 - iou,
+        "orient_err": orient,
+        "attr_err": 1 - acc,
+    }
+
+
+@dataclass
+class ClassThresholdResult:
+    """Matching of one (class, threshold, LCA level)."""
+
+    md: MetricData
+    pred_rows: NDArrayI64  # rows of the filtered predictions, in processing order
+    status: NDArrayI64  # FP / TP / IGNORED per row of pred_rows
+    match: NDArrayI64  # GT row (TP) or the GT that made it ignored, else -1
+
+
+@dataclass
+class EvalResult:
+    """Everything an evaluation computed."""
+
+    preset: EvalPreset
+    pred: EvalBoxes
+    gt: EvalBoxes
+    pred_keep: NDArrayBool
+    gt_keep: NDArrayBool
+    results: dict[tuple[str, float, int], ClassThresholdResult]
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> EvalResult:
+    """Evaluate predictions against the split's GT under a preset."""
+    t0 = time.perf_counter()
+    pred_keep = filter_boxes(pred_all, split.racks, preset)
+    gt_keep = filter_boxes(split.gt, split.racks, preset)
+    pred = pred_all.subset(pred_keep)
+    gt = split.gt.subset(gt_keep)
+    n_samples = len(split.sample_tokens)
+    gt_start = np.searchsorted(gt.sample, np.arange(n_samples), side="left").astype(np.int64)
+    gt_end = np.searchsorted(gt.sample, np.arange(n_samples), side="right").astype(np.int64)
+    gt_xy = gt.xyz[:, :2]
+    tax = preset.tax
+    names = preset.class_names
+    parents = [str(tax.parent(c)) for c in names]
+    parent_code = np.array([sorted(set(parents)).index(p) for p in parents])
+    gt_parent = parent_code[gt.cls] if len(gt) else np.zeros(0, dtype=np.int64)
+    results: dict[tuple[str, float, int], ClassThresholdResult] = {}
+    for c_idx, c in enumerate(names):
+        rows = np.nonzero(pred.cls == c_idx)[0]
+        rows = rows[processing_order(pred.score[rows])]
+        fine = gt.cls == c_idx
+        npos = int(fine.sum())
+        period = tax.info[c].yaw_period_rad
+        for lca in preset.lca_levels:
+            if lca == 0:
+                lca_mask = None
+            elif lca == 1:
+                lca_mask = (gt_parent == parent_code[c_idx]) & ~fine
+            else:
+                lca_mask = ~fine
+            for d in preset.dist_ths:
+                status, match, dist = greedy_match(
+                    pred.sample[rows], pred.xyz[rows, :2], gt_xy, fine, lca_mask, gt_start,
+                    gt_end, d)
+                is_tp = status == TP
+                if npos == 0 or not is_tp.any():
+                    md = MetricData.no_predictions()
+                else:
+                    keep = status != IGNORED
+                    tp_p = rows[is_tp]
+                    errs = tp_errors(pred, gt, tp_p, match[is_tp], dist[is_tp], period)
+                    md = metric_data(is_tp[keep].astype(float), pred.score[rows][keep], npos,
+                                     errs, pred.score[tp_p])
+                results[(c, d, lca)] = ClassThresholdResult(md, rows, status, match)
+    res = EvalResult(preset, pred_all, split.gt, pred_keep, gt_keep, results)
+    res.summary = summarize(res)
+    res.summary["eval_time"] = time.perf_counter() - t0
+    return res
+
+
+def _dist_key(d: float) -> str:
+    return str(float(d))
+
+
+def summarize(res: EvalResult) -> dict[str, Any]:
+    """The metrics_summary document (devkit keys and nesting, plus hierarchy and groups)."""
+    preset = res.preset
+    tax = preset.tax
+    names = preset.class_names
+    tp_d = preset.dist_th_tp
+
+    def level(lca: int) -> tuple[dict[str, dict[str, float]], dict[str, float], float]:
+        label_aps = {
+            c: {_dist_key(d): calc_ap(res.results[(c, d, lca)].md, preset.min_recall,
+                                      preset.min_precision) for d in preset.dist_ths}
+            for c in names
+        }
+        mean_dist = {c: float(np.mean(list(label_aps[c].values()))) for c in names}
+        return label_aps, mean_dist, float(np.mean(list(mean_dist.values())))
+
+    label_aps, mean_dist_aps, mean_ap = level(0)
+    label_tp: dict[str, dict[str, float]] = {}
+    for c in names:
+        md = res.results[(c, tp_d, 0)].md
+        undefined = tax.info[c].undefined_tp_errors
+        label_tp[c] = {
+            m: (float("nan") if m in undefined else calc_tp(md, preset.min_recall, m))
+            for m in _TP_ORDER
+        }
+    tp_errors = {m: float(np.nanmean([label_tp[c][m] for c in names])) for m in _TP_ORDER}
+    tp_scores = {m: max(0.0, 1.0 - tp_errors[m]) for m in _TP_ORDER}
+    total = float(preset.mean_ap_weight * mean_ap + np.sum(list(tp_scores.values())))
+    nd_score = total / float(preset.mean_ap_weight + len(tp_scores))
+    out: dict[str, Any] = {
+        "label_aps": label_aps,
+        "mean_dist_aps": mean_dist_aps,
+        "mean_ap": mean_ap,
+        "label_tp_errors": label_tp,
+        "tp_errors": tp_errors,
+        "tp_scores": tp_scores,
+        "nd_score": nd_score,
+        "eval_time": 0.0,
+        "cfg": preset.devkit_cfg(),
+    }
+    if preset.lca_levels != (0,):
+        hierarchy: dict[str, Any] = {}
+        for lca in preset.lca_levels:
+            aps, _, _ = level(lca)
+            # The LT3D per-class table averages LCA1 in the order 1.0, 0.5, 2.0, 4.0.
+            ds = list(preset.dist_ths)
+            if lca == 1 and len(ds) >= 2:
+                ds[0], ds[1] = ds[1], ds[0]
+            mean_d = {c: float(np.mean([aps[c][_dist_key(d)] for d in ds])) for c in names}
+            hierarchy[f"LCA{lca}"] = {
+                "label_aps": aps,
+                "mean_dist_aps": mean_d,
+                "mean_ap": float(np.mean([mean_d[c] for c in tax.classes])),
+            }
+        out["hierarchy"] = hierarchy
+        groups: dict[str, Any] = {}
+        for g in (*GROUP_NAMES, "All"):
+            members = tax.classes if g == "All" else tax.classes_in_group(g)
+            groups[g] = {
+                f"LCA{lca}": (float(np.mean([hierarchy[f"LCA{lca}"]["mean_dist_aps"][c]
+                                             for c in members])) if members else float("nan"))
+                for lca in preset.lca_levels
+            }
+            groups[g]["classes"] = list(members)
+        out["groups"] = groups
+    out["preset"] = {"name": preset.name, "version": preset.version,
+                     "config_hash": preset.config_hash(), "description": preset.description}
+    return out
+

@@ -1,0 +1,287 @@
+"""Evaluation inputs: the split's GT from the store and a nuScenes submission JSON.
+
+Both become :class:`~lt3d.metrics.boxes.EvalBoxes` in the devkit's list orders. Validation
+refuses what nuscenes-devkit 1.2.0 refuses, with errors that name the sample token and field
+(shared spec metrics.md 1.1 and 5), and also refuses zero-norm quaternions and non-positive sizes
+(the devkit accepts them and then crashes or computes on them). What the devkit accepts stays
+accepted with the same numbers: integer scores, NaN velocities, exactly 500 boxes, empty samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from lt3d.errors import InputError
+from lt3d.io.store import Dataset
+from lt3d.metrics.boxes import EvalBoxes, ego_distance
+from lt3d.metrics.presets import EvalPreset
+from lt3d.typing import NDArrayF64
+
+
+@dataclass(frozen=True)
+class SplitGT:
+    """The evaluated split: its samples (in sample-table order) and their GT.
+
+    Attributes:
+        sample_tokens: (S,) tokens of the split's samples.
+        ego_xyz: (S, 3) ego position at each sample's LIDAR_TOP key frame.
+        gt: GT boxes of the evaluated classes, grouped by sample in table order.
+        gt_tokens: (G,) annotation token of each GT box.
+        gt_visibility: (G,) visibility level (None where unknown).
+        racks: bike racks of the split's samples (all of them, any number of points).
+    """
+
+    sample_tokens: list[str]
+    ego_xyz: NDArrayF64
+    gt: EvalBoxes
+    gt_tokens: list[str]
+    gt_visibility: list[str | None]
+    racks: EvalBoxes
+
+
+def _empty_boxes() -> EvalBoxes:
+    z = np.zeros(0, dtype=np.int64)
+    f = np.zeros(0)
+    return EvalBoxes(z, z, z, z, f, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
+                     np.zeros((0, 2)), z, z, f)
+
+
+def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
+    """GT of a split as the devkit's ``load_gt`` builds it.
+
+    The split's samples are those whose scene is in the split, in sample-table order; a sample's
+    GT list is its annotations of an evaluated class in table order;
+    ``num_pts = num_lidar_pts + num_radar_pts``; the attribute is '' when there is none.
+
+    Raises:
+        InputError: the split is empty or unknown, a sample has no LIDAR_TOP key-frame pose, or
+            a GT annotation has more than one attribute.
+    """
+    samples = dataset.read("samples")
+    splits_col = samples.column("splits")
+    flat_hit = pc.equal(pc.list_flatten(splits_col), split).to_numpy(zero_copy_only=False)
+    parents = pc.list_parent_indices(splits_col).to_numpy()
+    in_split = np.zeros(samples.num_rows, dtype=bool)
+    in_split[parents[flat_hit]] = True
+    samples = samples.filter(pa.array(in_split))
+    if samples.num_rows == 0:
+        raise InputError(
+            f"no sample of dataset {dataset.name!r} is in split {split!r}",
+            file=str(dataset.table_path("samples")),
+            field="split",
+        )
+    tokens = samples.column("sample_token").to_pylist()
+    ego = np.column_stack([samples.column(c).to_numpy() for c in ("ego_tx_m", "ego_ty_m",
+                                                                  "ego_tz_m")])
+    if np.isnan(ego).any():
+        bad = tokens[int(np.nonzero(np.isnan(ego).any(axis=1))[0][0])]
+        raise InputError("sample has no LIDAR_TOP key-frame ego pose",
+                         file=str(dataset.table_path("samples")), record=bad, field="lidar_token")
+    class_col = f"class_{preset.taxonomy.replace('-', '_')}"
+    ann = dataset.read("annotations")
+    pos = pc.index_in(ann.column("sample_token"), value_set=samples.column("sample_token"))
+    ann = ann.append_column("_sample", pos).filter(pc.is_valid(pos))
+    racks = ann.filter(pc.equal(ann.column("raw_category"), preset.bike_rack_category))
+    gt = ann.filter(pc.is_valid(ann.column(class_col)))
+    # Sample order, then table order (the annotations table is in table order).
+    order = np.lexsort((gt.column("table_index").to_numpy(), gt.column("_sample").to_numpy()))
+    gt = gt.take(order)
+    n_attr = pc.list_value_length(gt.column("attribute_names")).to_numpy(zero_copy_only=False)
+    if (n_attr > 1).any():
+        i = int(np.nonzero(n_attr > 1)[0][0])
+        raise InputError("GT annotation has more than one attribute",
+                         file=str(dataset.table_path("annotations")),
+                         record=gt.column("annotation_token")[i].as_py(), field="attribute_names")
+    classes = list(preset.class_names)
+    attrs = list(preset.attributes)
+    return SplitGT(
+        sample_tokens=tokens,
+        ego_xyz=ego,
+        gt=_boxes_from_table(gt, class_col, classes, attrs, ego),
+        gt_tokens=gt.column("annotation_token").to_pylist(),
+        gt_visibility=gt.column("visibility_level").to_pylist(),
+        racks=_boxes_from_table(racks, None, classes, attrs, ego),
+    )
+
+
+def _boxes_from_table(
+    t: Any, class_col: str | None, classes: list[str], attrs: list[str], ego: NDArrayF64
+) -> EvalBoxes:
+    if t.num_rows == 0:
+        return _empty_boxes()
+    sample = t.column("_sample").to_numpy().astype(np.int64)
+    def col(name: str) -> NDArrayF64:
+        return np.asarray(t.column(name).to_numpy(), dtype=np.float64)
+
+    xyz = np.column_stack([col("tx_m"), col("ty_m"), col("tz_m")])
+    if class_col is not None:
+        cls = pc.index_in(t.column(class_col), value_set=pa.array(classes))
+        cls_np = cls.to_numpy(zero_copy_only=False)
+        cls_np = np.where(np.isnan(cls_np.astype(float)), -1, cls_np).astype(np.int64)
+    else:
+        cls_np = np.full(t.num_rows, -1, dtype=np.int64)
+    attr = pc.index_in(t.column("attribute_name"), value_set=pa.array(attrs))
+    attr_np = np.asarray(attr.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64)
+    # Position within the sample's list.
+    first = np.searchsorted(sample, sample, side="left")
+    return EvalBoxes(
+        sample=sample,
+        order=np.arange(t.num_rows, dtype=np.int64),
+        index_in_sample=np.arange(t.num_rows, dtype=np.int64) - first,
+        cls=cls_np,
+        score=np.full(t.num_rows, np.nan),
+        xyz=xyz,
+        wlh=np.column_stack([col("width_m"), col("length_m"), col("height_m")]),
+        quat=np.column_stack([col("qw"), col("qx"), col("qy"), col("qz")]),
+        vel=np.column_stack([col("vx_m_per_s"), col("vy_m_per_s")]),
+        attr=attr_np,
+        num_pts=(t.column("num_lidar_pts").to_numpy().astype(np.int64)
+                 + t.column("num_radar_pts").to_numpy().astype(np.int64)),
+        ego_dist=ego_distance(xyz, ego[sample]),
+    )
+
+
+@dataclass(frozen=True)
+class Submission:
+    """Predictions of a submission, in the devkit's concatenation order.
+
+    Attributes:
+        meta: the submission's ``meta`` block.
+        boxes: the predictions (``sample`` indexes the split's samples).
+        sample_order: (S_sub,) split-sample index of each submitted sample, in file order.
+    """
+
+    meta: dict[str, Any]
+    boxes: EvalBoxes
+    sample_order: list[int]
+
+
+def _float(v: Any, where: str, field: str, path: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise InputError(f"expected a number, got {v!r:.40}", file=path, record=where, field=field)
+    return float(v)
+
+
+def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Submission:
+    """Read and validate a nuScenes detection submission against the split.
+
+    Raises:
+        InputError: malformed file, ``results`` not a mapping, no ``meta``, a split sample
+            missing, a sample not in the split, more than ``max_boxes_per_sample`` boxes, an
+            unknown class or attribute, NaN in score/translation/size/rotation, a zero-norm
+            quaternion, a non-positive size, a field of the wrong shape. Each names the sample
+            token (and the box as ``token[i]``) and the field.
+    """
+    path = str(path)
+    try:
+        with open(path, "rb") as f:
+            doc = orjson.loads(f.read())
+    except OSError as exc:
+        raise InputError(f"cannot read submission: {exc.strerror}", file=path) from None
+    except orjson.JSONDecodeError as exc:
+        raise InputError(f"malformed JSON: {exc}", file=path) from None
+    if not isinstance(doc, dict):
+        raise InputError(f"expected a JSON object, got {type(doc).__name__}", file=path)
+    if "meta" not in doc:
+        raise InputError("submission has no 'meta'", file=path, field="meta")
+    results = doc.get("results")
+    if not isinstance(results, dict):
+        raise InputError(
+            f"expected 'results' to map sample tokens to box lists, got {type(results).__name__}",
+            file=path, field="results",
+        )
+    index = {t: i for i, t in enumerate(split.sample_tokens)}
+    for token in results:
+        if token not in index:
+            raise InputError("sample is not in the evaluated split", file=path, record=token,
+                             field="results")
+    missing = [t for t in split.sample_tokens if t not in results]
+    if missing:
+        raise InputError(f"{len(missing)} sample(s) of the split missing from the submission",
+                         file=path, record=missing[0], field="results")
+    classes = {c: i for i, c in enumerate(preset.class_names)}
+    attrs = {a: i for i, a in enumerate(preset.attributes)}
+    n = sum(len(v) if isinstance(v, list) else 0 for v in results.values())
+    sample = np.empty(n, dtype=np.int64)
+    iis = np.empty(n, dtype=np.int64)
+    cls = np.empty(n, dtype=np.int64)
+    score = np.empty(n)
+    xyz = np.empty((n, 3))
+    wlh = np.empty((n, 3))
+    quat = np.empty((n, 4))
+    vel = np.empty((n, 2))
+    attr = np.empty(n, dtype=np.int64)
+    k = 0
+    order: list[int] = []
+    vec = {"translation": (3, xyz), "size": (3, wlh), "rotation": (4, quat), "velocity": (2, vel)}
+    for token, boxes in results.items():
+        s = index[token]
+        order.append(s)
+        if not isinstance(boxes, list):
+            raise InputError(f"expected a list of boxes, got {type(boxes).__name__}", file=path,
+                             record=token, field="results")
+        if len(boxes) > preset.max_boxes_per_sample:
+            raise InputError(
+                f"expected at most {preset.max_boxes_per_sample} boxes per sample, "
+                f"got {len(boxes)}", file=path, record=token, field="results")
+        for i, b in enumerate(boxes):
+            where = f"{token}[{i}]"
+            if not isinstance(b, dict):
+                raise InputError(f"expected a box object, got {type(b).__name__}", file=path,
+                                 record=where)
+            for field, (length, arr) in vec.items():
+                v = b.get(field)
+                if not isinstance(v, list) or len(v) != length:
+                    raise InputError(f"expected {length} numbers, got {v!r:.60}", file=path,
+                                     record=where, field=field)
+                arr[k] = [_float(x, where, field, path) for x in v]
+            name = b.get("detection_name")
+            if name not in classes:
+                raise InputError(f"unknown detection_name {name!r}; expected one of "
+                                 f"{list(classes)}", file=path, record=where,
+                                 field="detection_name")
+            a = b.get("attribute_name", "")
+            if a != "" and a not in attrs:
+                raise InputError(f"unknown attribute_name {a!r}; expected '' or one of "
+                                 f"{list(attrs)}", file=path, record=where,
+                                 field="attribute_name")
+            sample[k] = s
+            iis[k] = i
+            cls[k] = classes[name]
+            attr[k] = attrs[a] if a != "" else -1
+            score[k] = _float(b.get("detection_score"), where, "detection_score", path)
+            k += 1
+    boxes_ = EvalBoxes(
+        sample=sample, order=np.arange(n, dtype=np.int64), index_in_sample=iis, cls=cls,
+        score=score, xyz=xyz, wlh=wlh, quat=quat, vel=vel, attr=attr,
+        num_pts=np.full(n, -1, dtype=np.int64),
+        ego_dist=ego_distance(xyz, split.ego_xyz[sample]) if n else np.zeros(0),
+    )
+    _check_values(boxes_, split, path)
+    meta = doc["meta"] if isinstance(doc["meta"], dict) else {"meta": doc["meta"]}
+    return Submission(meta=meta, boxes=boxes_, sample_order=order)
+
+
+def _check_values(b: EvalBoxes, split: SplitGT, path: str) -> None:
+    def fail(mask: Any, field: str, message: str) -> None:
+        if mask.any():
+            i = int(np.nonzero(mask)[0][0])
+            token = split.sample_tokens[int(b.sample[i])]
+            raise InputError(message, file=path, record=f"{token}[{int(b.index_in_sample[i])}]",
+                             field=field)
+
+    fail(~np.isfinite(b.score), "detection_score", "expected a finite score, got NaN or inf")
+    fail(~np.isfinite(b.xyz).all(axis=1), "translation", "expected finite numbers, got NaN/inf")
+    fail(~np.isfinite(b.wlh).all(axis=1), "size", "expected finite numbers, got NaN/inf")
+    fail((b.wlh <= 0).any(axis=1), "size", "expected positive sizes")
+    fail(~np.isfinite(b.quat).all(axis=1), "rotation", "expected finite numbers, got NaN/inf")
+    norm = np.sqrt((b.quat * b.quat).sum(axis=1))
+    fail(norm == 0, "rotation", "expected a non-zero quaternion, got norm 0")
+    fail(np.isinf(b.vel).any(axis=1), "velocity", "expected finite numbers or NaN, got inf")
