@@ -102,9 +102,7 @@ def metric_data(
     for key in TP_METRICS:
         tmp = cummean(tp_errors[key])
         curves[key] = np.interp(confidence[::-1], tp_conf[::-1], tmp[::-1])[::-1]
-    return MetricData(
-        recall=rec_interp, precision=precision, confidence=confidence, **curves
-    )
+    return MetricData(recall=rec_interp, precision=precision, confidence=confidence, **curves)
 
 
 def calc_ap(md: MetricData, min_recall: float, min_precision: float) -> float:

@@ -34,8 +34,9 @@ def filter_boxes(boxes: EvalBoxes, racks: EvalBoxes, preset: EvalPreset) -> NDAr
     ranges = np.array([preset.tax.range_m(c) for c in preset.class_names])
     keep = boxes.ego_dist < ranges[boxes.cls]
     keep &= boxes.num_pts != 0
-    rack_cls = [preset.class_names.index(c) for c in preset.bike_rack_classes
-                if c in preset.class_names]
+    rack_cls = [
+        preset.class_names.index(c) for c in preset.bike_rack_classes if c in preset.class_names
+    ]
     bikes = np.nonzero(np.isin(boxes.cls, rack_cls) & keep)[0]
     if len(bikes) and len(racks):
         # All (bike, rack) pairs within a sample.
@@ -47,8 +48,9 @@ def filter_boxes(boxes: EvalBoxes, racks: EvalBoxes, preset: EvalPreset) -> NDAr
         if counts.sum():
             bike_rep = np.repeat(bikes, counts)
             rack_idx = order[np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])]
-            inside = points_in_boxes(boxes.xyz[bike_rep], racks.xyz[rack_idx],
-                                     racks.wlh[rack_idx], racks.quat[rack_idx])
+            inside = points_in_boxes(
+                boxes.xyz[bike_rep], racks.xyz[rack_idx], racks.wlh[rack_idx], racks.quat[rack_idx]
+            )
             keep[np.unique(bike_rep[inside])] = False
     return np.asarray(keep, dtype=np.bool_)
 
@@ -58,8 +60,9 @@ def _angle_diff(x: NDArrayF64, y: NDArrayF64, period: NDArrayF64) -> NDArrayF64:
     return np.asarray(np.where(diff > np.pi, diff - 2 * np.pi, diff), dtype=np.float64)
 
 
-def tp_errors(pred: EvalBoxes, gt: EvalBoxes, p: NDArrayI64, g: NDArrayI64, dist: NDArrayF64,
-              period: float) -> dict[str, NDArrayF64]:
+def tp_errors(
+    pred: EvalBoxes, gt: EvalBoxes, p: NDArrayI64, g: NDArrayI64, dist: NDArrayF64, period: float
+) -> dict[str, NDArrayF64]:
     """The five TP errors of matched pairs (pred rows ``p``, GT rows ``g``), devkit formulas."""
     dv = pred.vel[p] - gt.vel[g]
     sa, sr = gt.wlh[g], pred.wlh[p]
@@ -136,8 +139,15 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
                 lca_mask = ~fine
             for d in preset.dist_ths:
                 status, match, dist = greedy_match(
-                    pred.sample[rows], pred.xyz[rows, :2], gt_xy, fine, lca_mask, gt_start,
-                    gt_end, d)
+                    pred.sample[rows],
+                    pred.xyz[rows, :2],
+                    gt_xy,
+                    fine,
+                    lca_mask,
+                    gt_start,
+                    gt_end,
+                    d,
+                )
                 is_tp = status == TP
                 if npos == 0 or not is_tp.any():
                     md = MetricData.no_predictions()
@@ -145,8 +155,13 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
                     keep = status != IGNORED
                     tp_p = rows[is_tp]
                     errs = tp_errors(pred, gt, tp_p, match[is_tp], dist[is_tp], period)
-                    md = metric_data(is_tp[keep].astype(float), pred.score[rows][keep], npos,
-                                     errs, pred.score[tp_p])
+                    md = metric_data(
+                        is_tp[keep].astype(float),
+                        pred.score[rows][keep],
+                        npos,
+                        errs,
+                        pred.score[tp_p],
+                    )
                 results[(c, d, lca)] = ClassThresholdResult(md, rows, status, match)
     res = EvalResult(preset, pred_all, split.gt, pred_keep, gt_keep, results)
     res.summary = summarize(res)
@@ -167,8 +182,12 @@ def summarize(res: EvalResult) -> dict[str, Any]:
 
     def level(lca: int) -> tuple[dict[str, dict[str, float]], dict[str, float], float]:
         label_aps = {
-            c: {_dist_key(d): calc_ap(res.results[(c, d, lca)].md, preset.min_recall,
-                                      preset.min_precision) for d in preset.dist_ths}
+            c: {
+                _dist_key(d): calc_ap(
+                    res.results[(c, d, lca)].md, preset.min_recall, preset.min_precision
+                )
+                for d in preset.dist_ths
+            }
             for c in names
         }
         mean_dist = {c: float(np.mean(list(label_aps[c].values()))) for c in names}
@@ -217,13 +236,19 @@ def summarize(res: EvalResult) -> dict[str, Any]:
         for g in (*GROUP_NAMES, "All"):
             members = tax.classes if g == "All" else tax.classes_in_group(g)
             groups[g] = {
-                f"LCA{lca}": (float(np.mean([hierarchy[f"LCA{lca}"]["mean_dist_aps"][c]
-                                             for c in members])) if members else float("nan"))
+                f"LCA{lca}": (
+                    float(np.mean([hierarchy[f"LCA{lca}"]["mean_dist_aps"][c] for c in members]))
+                    if members
+                    else float("nan")
+                )
                 for lca in preset.lca_levels
             }
             groups[g]["classes"] = list(members)
         out["groups"] = groups
-    out["preset"] = {"name": preset.name, "version": preset.version,
-                     "config_hash": preset.config_hash(), "description": preset.description}
+    out["preset"] = {
+        "name": preset.name,
+        "version": preset.version,
+        "config_hash": preset.config_hash(),
+        "description": preset.description,
+    }
     return out
-

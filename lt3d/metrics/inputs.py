@@ -9,18 +9,19 @@ accepted with the same numbers: integer scores, NaN velocities, exactly 500 boxe
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import orjson
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from lt3d.errors import InputError
 from lt3d.io.store import Dataset
 from lt3d.metrics.boxes import EvalBoxes, ego_distance
+from lt3d.metrics.fastjson import FastPathError, RawSubmission, read_submission_columns
 from lt3d.metrics.presets import EvalPreset
 from lt3d.typing import NDArrayF64
 
@@ -49,8 +50,20 @@ class SplitGT:
 def _empty_boxes() -> EvalBoxes:
     z = np.zeros(0, dtype=np.int64)
     f = np.zeros(0)
-    return EvalBoxes(z, z, z, z, f, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
-                     np.zeros((0, 2)), z, z, f)
+    return EvalBoxes(
+        z,
+        z,
+        z,
+        z,
+        f,
+        np.zeros((0, 3)),
+        np.zeros((0, 3)),
+        np.zeros((0, 4)),
+        np.zeros((0, 2)),
+        z,
+        z,
+        f,
+    )
 
 
 def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
@@ -78,12 +91,17 @@ def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
             field="split",
         )
     tokens = samples.column("sample_token").to_pylist()
-    ego = np.column_stack([samples.column(c).to_numpy() for c in ("ego_tx_m", "ego_ty_m",
-                                                                  "ego_tz_m")])
+    ego = np.column_stack(
+        [samples.column(c).to_numpy() for c in ("ego_tx_m", "ego_ty_m", "ego_tz_m")]
+    )
     if np.isnan(ego).any():
         bad = tokens[int(np.nonzero(np.isnan(ego).any(axis=1))[0][0])]
-        raise InputError("sample has no LIDAR_TOP key-frame ego pose",
-                         file=str(dataset.table_path("samples")), record=bad, field="lidar_token")
+        raise InputError(
+            "sample has no LIDAR_TOP key-frame ego pose",
+            file=str(dataset.table_path("samples")),
+            record=bad,
+            field="lidar_token",
+        )
     class_col = f"class_{preset.taxonomy.replace('-', '_')}"
     ann = dataset.read("annotations")
     pos = pc.index_in(ann.column("sample_token"), value_set=samples.column("sample_token"))
@@ -96,9 +114,12 @@ def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
     n_attr = pc.list_value_length(gt.column("attribute_names")).to_numpy(zero_copy_only=False)
     if (n_attr > 1).any():
         i = int(np.nonzero(n_attr > 1)[0][0])
-        raise InputError("GT annotation has more than one attribute",
-                         file=str(dataset.table_path("annotations")),
-                         record=gt.column("annotation_token")[i].as_py(), field="attribute_names")
+        raise InputError(
+            "GT annotation has more than one attribute",
+            file=str(dataset.table_path("annotations")),
+            record=gt.column("annotation_token")[i].as_py(),
+            field="attribute_names",
+        )
     classes = list(preset.class_names)
     attrs = list(preset.attributes)
     return SplitGT(
@@ -117,6 +138,7 @@ def _boxes_from_table(
     if t.num_rows == 0:
         return _empty_boxes()
     sample = t.column("_sample").to_numpy().astype(np.int64)
+
     def col(name: str) -> NDArrayF64:
         return np.asarray(t.column(name).to_numpy(), dtype=np.float64)
 
@@ -142,8 +164,10 @@ def _boxes_from_table(
         quat=np.column_stack([col("qw"), col("qx"), col("qy"), col("qz")]),
         vel=np.column_stack([col("vx_m_per_s"), col("vy_m_per_s")]),
         attr=attr_np,
-        num_pts=(t.column("num_lidar_pts").to_numpy().astype(np.int64)
-                 + t.column("num_radar_pts").to_numpy().astype(np.int64)),
+        num_pts=(
+            t.column("num_lidar_pts").to_numpy().astype(np.int64)
+            + t.column("num_radar_pts").to_numpy().astype(np.int64)
+        ),
         ego_dist=ego_distance(xyz, ego[sample]),
     )
 
@@ -172,6 +196,9 @@ def _float(v: Any, where: str, field: str, path: str) -> float:
 def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Submission:
     """Read and validate a nuScenes detection submission against the split.
 
+    The file is read by the streaming columnar reader (:mod:`lt3d.metrics.fastjson`); files it
+    cannot vouch for are re-read with Python's json, which also gives the exact error.
+
     Raises:
         InputError: malformed file, ``results`` not a mapping, no ``meta``, a split sample
             missing, a sample not in the split, more than ``max_boxes_per_sample`` boxes, an
@@ -181,11 +208,130 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
     """
     path = str(path)
     try:
-        with open(path, "rb") as f:
-            doc = orjson.loads(f.read())
+        raw = read_submission_columns(path)
+        if raw.meta is None or len(set(raw.sample_keys)) != len(raw.sample_keys):
+            raise FastPathError("meta or duplicate keys: use the exact reader")
+        return _from_columns(raw, split, preset, path)
+    except FastPathError:
+        pass
     except OSError as exc:
         raise InputError(f"cannot read submission: {exc.strerror}", file=path) from None
-    except orjson.JSONDecodeError as exc:
+    return _load_slow(path, split, preset)
+
+
+def _check_samples(keys: list[str], split: SplitGT, path: str) -> dict[str, int]:
+    index = {t: i for i, t in enumerate(split.sample_tokens)}
+    for token in keys:
+        if token not in index:
+            raise InputError(
+                "sample is not in the evaluated split", file=path, record=token, field="results"
+            )
+    present = set(keys)
+    missing = [t for t in split.sample_tokens if t not in present]
+    if missing:
+        raise InputError(
+            f"{len(missing)} sample(s) of the split missing from the submission",
+            file=path,
+            record=missing[0],
+            field="results",
+        )
+    return index
+
+
+def _from_columns(raw: RawSubmission, split: SplitGT, preset: EvalPreset, path: str) -> Submission:
+    index = _check_samples(raw.sample_keys, split, path)
+    keys = raw.sample_keys
+    n = raw.boxes.num_rows
+    per_sample = np.bincount(raw.box_sample, minlength=len(keys)) if n else np.zeros(len(keys))
+    over = np.nonzero(per_sample > preset.max_boxes_per_sample)[0]
+    if len(over):
+        raise InputError(
+            f"expected at most {preset.max_boxes_per_sample} boxes per sample, "
+            f"got {int(per_sample[over[0]])}",
+            file=path,
+            record=keys[int(over[0])],
+            field="results",
+        )
+    starts = np.concatenate([[0], np.cumsum(per_sample)[:-1]]).astype(np.int64)
+    iis = np.arange(n, dtype=np.int64) - starts[raw.box_sample]
+
+    def where(i: int) -> str:
+        return f"{keys[int(raw.box_sample[i])]}[{int(iis[i])}]"
+
+    t = raw.boxes
+    arrays: dict[str, NDArrayF64] = {}
+    for field, length in (("translation", 3), ("size", 3), ("rotation", 4), ("velocity", 2)):
+        col = t.column(field).combine_chunks()
+        lens = pc.list_value_length(col).fill_null(-1).to_numpy(zero_copy_only=False)
+        bad = np.nonzero(lens != length)[0]
+        if len(bad):
+            raise InputError(
+                f"expected {length} numbers, got {col[int(bad[0])].as_py()!r:.60}",
+                file=path,
+                record=where(int(bad[0])),
+                field=field,
+            )
+        flat = pc.list_flatten(col).to_numpy(zero_copy_only=False).astype(np.float64)
+        arrays[field] = flat.reshape(n, length)
+    names = t.column("detection_name").combine_chunks()
+    cls = pc.index_in(names, value_set=pa.array(list(preset.class_names)))
+    bad = np.nonzero(~cls.is_valid().to_numpy(zero_copy_only=False))[0]
+    if len(bad):
+        raise InputError(
+            f"unknown detection_name {names[int(bad[0])].as_py()!r}; expected one "
+            f"of {list(preset.class_names)}",
+            file=path,
+            record=where(int(bad[0])),
+            field="detection_name",
+        )
+    attr_names = t.column("attribute_name").combine_chunks().fill_null("")
+    attr = pc.index_in(attr_names, value_set=pa.array(list(preset.attributes)))
+    bad = np.nonzero(
+        ~attr.is_valid().to_numpy(zero_copy_only=False)
+        & pc.not_equal(attr_names, "").to_numpy(zero_copy_only=False)
+    )[0]
+    if len(bad):
+        raise InputError(
+            f"unknown attribute_name {attr_names[int(bad[0])].as_py()!r}; "
+            f"expected '' or one of {list(preset.attributes)}",
+            file=path,
+            record=where(int(bad[0])),
+            field="attribute_name",
+        )
+    score = t.column("detection_score").to_numpy().astype(np.float64)
+    sample = (
+        np.array([index[k] for k in keys], dtype=np.int64)[raw.box_sample]
+        if n
+        else (np.zeros(0, dtype=np.int64))
+    )
+    xyz = arrays["translation"]
+    boxes = EvalBoxes(
+        sample=sample,
+        order=np.arange(n, dtype=np.int64),
+        index_in_sample=iis,
+        cls=np.asarray(cls.to_numpy(zero_copy_only=False), dtype=np.int64),
+        score=score,
+        xyz=xyz,
+        wlh=arrays["size"],
+        quat=arrays["rotation"],
+        vel=arrays["velocity"],
+        attr=np.asarray(attr.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64),
+        num_pts=np.full(n, -1, dtype=np.int64),
+        ego_dist=ego_distance(xyz, split.ego_xyz[sample]) if n else np.zeros(0),
+    )
+    _check_values(boxes, split, path)
+    meta = raw.meta if isinstance(raw.meta, dict) else {"meta": raw.meta}
+    return Submission(meta=meta, boxes=boxes, sample_order=[index[k] for k in keys])
+
+
+def _load_slow(path: str, split: SplitGT, preset: EvalPreset) -> Submission:
+    """The exact reader: Python's json, one object per box (slow; odd files only)."""
+    try:
+        with open(path, "rb") as f:
+            doc = json.loads(f.read())
+    except OSError as exc:
+        raise InputError(f"cannot read submission: {exc.strerror}", file=path) from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"malformed JSON: {exc}", file=path) from None
     if not isinstance(doc, dict):
         raise InputError(f"expected a JSON object, got {type(doc).__name__}", file=path)
@@ -195,17 +341,10 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
     if not isinstance(results, dict):
         raise InputError(
             f"expected 'results' to map sample tokens to box lists, got {type(results).__name__}",
-            file=path, field="results",
+            file=path,
+            field="results",
         )
-    index = {t: i for i, t in enumerate(split.sample_tokens)}
-    for token in results:
-        if token not in index:
-            raise InputError("sample is not in the evaluated split", file=path, record=token,
-                             field="results")
-    missing = [t for t in split.sample_tokens if t not in results]
-    if missing:
-        raise InputError(f"{len(missing)} sample(s) of the split missing from the submission",
-                         file=path, record=missing[0], field="results")
+    index = _check_samples(list(results), split, path)
     classes = {c: i for i, c in enumerate(preset.class_names)}
     attrs = {a: i for i, a in enumerate(preset.attributes)}
     n = sum(len(v) if isinstance(v, list) else 0 for v in results.values())
@@ -225,33 +364,52 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
         s = index[token]
         order.append(s)
         if not isinstance(boxes, list):
-            raise InputError(f"expected a list of boxes, got {type(boxes).__name__}", file=path,
-                             record=token, field="results")
+            raise InputError(
+                f"expected a list of boxes, got {type(boxes).__name__}",
+                file=path,
+                record=token,
+                field="results",
+            )
         if len(boxes) > preset.max_boxes_per_sample:
             raise InputError(
                 f"expected at most {preset.max_boxes_per_sample} boxes per sample, "
-                f"got {len(boxes)}", file=path, record=token, field="results")
+                f"got {len(boxes)}",
+                file=path,
+                record=token,
+                field="results",
+            )
         for i, b in enumerate(boxes):
             where = f"{token}[{i}]"
             if not isinstance(b, dict):
-                raise InputError(f"expected a box object, got {type(b).__name__}", file=path,
-                                 record=where)
+                raise InputError(
+                    f"expected a box object, got {type(b).__name__}", file=path, record=where
+                )
             for field, (length, arr) in vec.items():
                 v = b.get(field)
                 if not isinstance(v, list) or len(v) != length:
-                    raise InputError(f"expected {length} numbers, got {v!r:.60}", file=path,
-                                     record=where, field=field)
+                    raise InputError(
+                        f"expected {length} numbers, got {v!r:.60}",
+                        file=path,
+                        record=where,
+                        field=field,
+                    )
                 arr[k] = [_float(x, where, field, path) for x in v]
             name = b.get("detection_name")
             if name not in classes:
-                raise InputError(f"unknown detection_name {name!r}; expected one of "
-                                 f"{list(classes)}", file=path, record=where,
-                                 field="detection_name")
+                raise InputError(
+                    f"unknown detection_name {name!r}; expected one of {list(classes)}",
+                    file=path,
+                    record=where,
+                    field="detection_name",
+                )
             a = b.get("attribute_name", "")
             if a != "" and a not in attrs:
-                raise InputError(f"unknown attribute_name {a!r}; expected '' or one of "
-                                 f"{list(attrs)}", file=path, record=where,
-                                 field="attribute_name")
+                raise InputError(
+                    f"unknown attribute_name {a!r}; expected '' or one of {list(attrs)}",
+                    file=path,
+                    record=where,
+                    field="attribute_name",
+                )
             sample[k] = s
             iis[k] = i
             cls[k] = classes[name]
@@ -259,8 +417,16 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
             score[k] = _float(b.get("detection_score"), where, "detection_score", path)
             k += 1
     boxes_ = EvalBoxes(
-        sample=sample, order=np.arange(n, dtype=np.int64), index_in_sample=iis, cls=cls,
-        score=score, xyz=xyz, wlh=wlh, quat=quat, vel=vel, attr=attr,
+        sample=sample,
+        order=np.arange(n, dtype=np.int64),
+        index_in_sample=iis,
+        cls=cls,
+        score=score,
+        xyz=xyz,
+        wlh=wlh,
+        quat=quat,
+        vel=vel,
+        attr=attr,
         num_pts=np.full(n, -1, dtype=np.int64),
         ego_dist=ego_distance(xyz, split.ego_xyz[sample]) if n else np.zeros(0),
     )
@@ -274,8 +440,9 @@ def _check_values(b: EvalBoxes, split: SplitGT, path: str) -> None:
         if mask.any():
             i = int(np.nonzero(mask)[0][0])
             token = split.sample_tokens[int(b.sample[i])]
-            raise InputError(message, file=path, record=f"{token}[{int(b.index_in_sample[i])}]",
-                             field=field)
+            raise InputError(
+                message, file=path, record=f"{token}[{int(b.index_in_sample[i])}]", field=field
+            )
 
     fail(~np.isfinite(b.score), "detection_score", "expected a finite score, got NaN or inf")
     fail(~np.isfinite(b.xyz).all(axis=1), "translation", "expected finite numbers, got NaN/inf")

@@ -61,8 +61,10 @@ def eval_tables(res: EvalResult, split: SplitGT) -> tuple[pa.Table, pa.Table]:
         "visibility_level": np.array(split.gt_visibility, dtype=object)[keep_g] if m else [],
         "num_pts": gt.num_pts,
     }
-    errors = {k: np.full(n, np.nan) for k in ("trans_err", "scale_err", "orient_err",
-                                              "vel_err", "attr_err")}
+    errors = {
+        k: np.full(n, np.nan)
+        for k in ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+    }
     has_err = np.zeros(n, dtype=bool)
     for d in EVAL_THRESHOLDS:
         sfx = threshold_suffix(d)
@@ -83,8 +85,9 @@ def eval_tables(res: EvalResult, split: SplitGT) -> tuple[pa.Table, pa.Table]:
                     rows = r0.pred_rows[is_tp]
                     dx = pred.xyz[rows, :2] - gt.xyz[r0.match[is_tp], :2]
                     dist = np.sqrt(dx[:, 0] * dx[:, 0] + dx[:, 1] * dx[:, 1])
-                    e = tp_errors(pred, gt, rows, r0.match[is_tp], dist,
-                                  preset.tax.info[c].yaw_period_rad)
+                    e = tp_errors(
+                        pred, gt, rows, r0.match[is_tp], dist, preset.tax.info[c].yaw_period_rad
+                    )
                     for k, v in e.items():
                         errors[k][rows] = v
                     has_err[rows] = True
@@ -102,7 +105,8 @@ def eval_tables(res: EvalResult, split: SplitGT) -> tuple[pa.Table, pa.Table]:
         det[k] = pa.array(v, mask=~has_err)
     _ = (IGNORED, keep_p)
     return pa.table({k: _arr(v) for k, v in det.items()}), pa.table(
-        {k: _arr(v) for k, v in gtd.items()})
+        {k: _arr(v) for k, v in gtd.items()}
+    )
 
 
 def _arr(v: Any) -> pa.Array:
