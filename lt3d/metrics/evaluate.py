@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from lt3d.metrics.arith import norm2_array
 from lt3d.metrics.boxes import EvalBoxes, points_in_boxes, yaw_of
 from lt3d.metrics.curves import MetricData, calc_ap, calc_tp, metric_data
 from lt3d.metrics.inputs import SplitGT
@@ -77,7 +78,7 @@ def tp_errors(
     acc = np.where(ga < 0, np.nan, (ga == pa_).astype(float))
     return {
         "trans_err": dist,
-        "vel_err": np.sqrt(dv[:, 0] * dv[:, 0] + dv[:, 1] * dv[:, 1]),
+        "vel_err": norm2_array(dv[:, 0], dv[:, 1]),
         "scale_err": 1 - iou,
         "orient_err": orient,
         "attr_err": 1 - acc,

@@ -2,8 +2,8 @@
 
 The matching loop is compiled with numba: it walks the predictions of one class in processing
 order and, per prediction, the GT list of its sample. No Python object is made per box. The
-distance is ``sqrt(dx*dx + dy*dy)`` in plain IEEE arithmetic (no fused multiply-add), which is
-bit-identical to the devkit's ``np.linalg.norm`` of the 2-vector (shared spec metrics.md 1.3).
+distance is the devkit's ``np.linalg.norm`` of the 2-vector, with the same rounding as numpy's
+on this machine (:mod:`lt3d.metrics.arith`).
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from lt3d.metrics.arith import NORM_MODE, norm2
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
 #: Status of a prediction after matching.
@@ -30,6 +31,7 @@ def _greedy(  # pragma: no cover - compiled
     gt_end: NDArrayI64,
     dist_th: float,
     use_lca: bool,
+    mode: int,
 ) -> tuple[NDArrayI64, NDArrayI64, NDArrayF64]:
     n = pred_sample.shape[0]
     taken = np.zeros(gt_x.shape[0], dtype=np.bool_)
@@ -42,9 +44,7 @@ def _greedy(  # pragma: no cover - compiled
         best = -1
         for g in range(gt_start[s], gt_end[s]):
             if gt_fine[g] and not taken[g]:
-                dx = pred_x[p] - gt_x[g]
-                dy = pred_y[p] - gt_y[g]
-                d = np.sqrt(dx * dx + dy * dy)
+                d = norm2(pred_x[p] - gt_x[g], pred_y[p] - gt_y[g], mode)
                 if d < min_d:
                     min_d = d
                     best = g
@@ -58,9 +58,7 @@ def _greedy(  # pragma: no cover - compiled
             cand = -1
             for g in range(gt_start[s], gt_end[s]):
                 if gt_lca[g] and not taken[g]:
-                    dx = pred_x[p] - gt_x[g]
-                    dy = pred_y[p] - gt_y[g]
-                    d = np.sqrt(dx * dx + dy * dy)
+                    d = norm2(pred_x[p] - gt_x[g], pred_y[p] - gt_y[g], mode)
                     if d < min_d:
                         min_d = d
                         cand = g
@@ -116,6 +114,7 @@ def greedy_match(
         np.ascontiguousarray(gt_end, dtype=np.int64),
         float(dist_th),
         gt_lca is not None,
+        NORM_MODE,
     )
     return status, match, dist
 

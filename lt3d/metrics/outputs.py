@@ -14,6 +14,7 @@ import pyarrow as pa
 
 from lt3d.io.parquet import write_table
 from lt3d.io.schemas import EVAL_THRESHOLDS, threshold_suffix
+from lt3d.metrics.arith import norm2_array
 from lt3d.metrics.evaluate import EvalResult, tp_errors
 from lt3d.metrics.inputs import SplitGT
 from lt3d.metrics.matching import IGNORED, TP
@@ -84,7 +85,7 @@ def eval_tables(res: EvalResult, split: SplitGT) -> tuple[pa.Table, pa.Table]:
                 if d == preset.dist_th_tp and is_tp.any():
                     rows = r0.pred_rows[is_tp]
                     dx = pred.xyz[rows, :2] - gt.xyz[r0.match[is_tp], :2]
-                    dist = np.sqrt(dx[:, 0] * dx[:, 0] + dx[:, 1] * dx[:, 1])
+                    dist = norm2_array(dx[:, 0], dx[:, 1])
                     e = tp_errors(
                         pred, gt, rows, r0.match[is_tp], dist, preset.tax.info[c].yaw_period_rad
                     )
