@@ -35,7 +35,7 @@ def _fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cove
 
 @njit(cache=True, nogil=True)
 def norm2(x: float, y: float, mode: int) -> float:  # pragma: no cover - compiled
-    """Norm of (x, y): mode 0 ``sqrt(x*x + y*y)``, 1 ``sqrt(fma(y, y, x*x))``, 2 ``fma(x,x,y*y)``."""
+    """Norm of (x, y): mode 0 plain, 1 ``sqrt(fma(y, y, x*x))``, 2 ``sqrt(fma(x, x, y*y))``."""
     if mode == 1:
         return float(np.sqrt(_fma(y, y, x * x)))
     if mode == 2:

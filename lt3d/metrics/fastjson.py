@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import io
 import json
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +43,7 @@ BOX_SCHEMA = pa.schema(
 )
 
 _BLOCK = 1 << 24  # 16 MiB of input per read
-_FLUSH = 1 << 25  # parse the NDJSON buffer once it holds 32 MiB
+_FLUSH = 1 << 23  # parse the NDJSON buffer once it holds 8 MiB
 
 # State vector indices.
 _DEPTH, _INSTR, _ESC, _MODE, _RESNEXT, _SKIP, _NKEYS, _NBOX, _ERR, _KEYSTART, _META0, _META1 = (
@@ -72,8 +73,32 @@ def _scan(
     """Consume ``buf[:n]``; return (bytes consumed, new out_len). Stops early to flush."""
     i = 0
     while i < n:
-        c = buf[i]
         mode = st[_MODE]
+        if mode == _BOX and st[_SKIP] == 0:
+            # Fast runs: copy plain bytes of a box until a byte that needs the state machine.
+            if st[_INSTR] == 1:
+                while i < n:
+                    c = buf[i]
+                    if c == 34 or c == 92 or st[_ESC] == 1:
+                        break
+                    out[out_len] = c
+                    out_len += 1
+                    i += 1
+            else:
+                while i < n:
+                    c = buf[i]
+                    if c == 32:
+                        i += 1
+                        continue
+                    if (c == 34 or c == 123 or c == 125 or c == 91 or c == 93 or c == 78
+                            or c == 10 or c == 13 or c == 9):
+                        break
+                    out[out_len] = c
+                    out_len += 1
+                    i += 1
+            if i >= n:
+                break
+        c = buf[i]
         if st[_SKIP] > 0:
             st[_SKIP] -= 1
             i += 1
@@ -188,9 +213,8 @@ def _scan(
                 out[out_len + 3] = 108
                 out_len += 4
                 st[_SKIP] = 2
-            elif c == 10 or c == 13:
-                out[out_len] = 32
-                out_len += 1
+            elif c == 10 or c == 13 or c == 9 or c == 32:
+                pass
             else:
                 out[out_len] = c
                 out_len += 1
@@ -198,6 +222,20 @@ def _scan(
             st[_RESNEXT] = 0
         i += 1
     return i, out_len
+
+
+def _parse_ndjson(data: bytes) -> pa.Table:
+    try:
+        t = pj.read_json(
+            io.BytesIO(data),
+            read_options=pj.ReadOptions(block_size=1 << 23),
+            parse_options=pj.ParseOptions(
+                explicit_schema=BOX_SCHEMA, unexpected_field_behavior="ignore"
+            ),
+        )
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+        raise FastPathError(str(exc)) from None
+    return t.select(BOX_SCHEMA.names)
 
 
 @dataclass(frozen=True)
@@ -243,26 +281,17 @@ def read_submission_columns(path: str | Path) -> RawSubmission:
     base = 0
     out_len = 0
 
+    pending: list[tuple[Future[pa.Table], NDArrayI64, int]] = []
+    pool = ThreadPoolExecutor(max_workers=1)
+
     def flush() -> None:
+        # Hand the NDJSON buffer to the parser thread; the scan goes on meanwhile.
         nonlocal out_len
         nb = int(st[_NBOX])
         if out_len == 0 and nb == 0:
             return
         data = out[:out_len].tobytes()
-        try:
-            t = pj.read_json(
-                io.BytesIO(data),
-                read_options=pj.ReadOptions(block_size=1 << 24),
-                parse_options=pj.ParseOptions(
-                    explicit_schema=BOX_SCHEMA, unexpected_field_behavior="ignore"
-                ),
-            )
-        except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
-            raise FastPathError(str(exc)) from None
-        if t.num_rows != nb:
-            raise FastPathError(f"expected {nb} boxes, parsed {t.num_rows}")
-        tables.append(t.select(BOX_SCHEMA.names))
-        sample_parts.append(box_key[:nb].copy())
+        pending.append((pool.submit(_parse_ndjson, data), box_key[:nb].copy(), nb))
         st[_NBOX] = 0
         out_len = 0
 
@@ -293,6 +322,15 @@ def read_submission_columns(path: str | Path) -> RawSubmission:
                     flush()
             base += n
     flush()
+    try:
+        for fut, keys_of_boxes, nb in pending:
+            t = fut.result()
+            if t.num_rows != nb:
+                raise FastPathError(f"expected {nb} boxes, parsed {t.num_rows}")
+            tables.append(t)
+            sample_parts.append(keys_of_boxes)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     if st[_DEPTH] != 0 or st[_INSTR] != 0:
         raise FastPathError("unbalanced JSON")
     nkeys = int(st[_NKEYS])
