@@ -177,12 +177,19 @@ def evaluate(
     preset: Annotated[str, typer.Option(help="Evaluation preset: nuscenes or lt3d.")] = "lt3d",
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("eval"),
     store: StoreOpt = None,
+    confusion: Annotated[bool, typer.Option(help="Confusion within superclasses.")] = False,
+    by_distance: Annotated[bool, typer.Option(help="AP per ego-distance bin.")] = False,
+    by_visibility: Annotated[bool, typer.Option(help="Recall per visibility level.")] = False,
+    by_superclass: Annotated[bool, typer.Option(help="Recall per superclass.")] = False,
 ) -> None:
     """Evaluate a submission: metrics_summary.json, curves and per-box tables for SQL."""
     from lt3d.metrics.run import run_evaluate
 
+    flags = {"confusion": confusion, "distance": by_distance, "visibility": by_visibility,
+             "superclass": by_superclass}
     try:
-        res = run_evaluate(submission, dataset, split, preset, out, store)
+        res = run_evaluate(submission, dataset, split, preset, out, store,
+                           tuple(k for k, v in flags.items() if v))
     except LT3DError as exc:
         raise _fail(exc) from None
     s = res.summary

@@ -324,6 +324,50 @@ METRICS_DETAILS = _schema(
     "the 101-point curves per class, threshold and LCA level",
 )
 
+BREAKDOWN_CONFUSION = _schema(
+    "breakdown_confusion",
+    [
+        _f("superclass", _STR),
+        _f("gt_class", _STR),
+        _f("pred_class", _STR),
+        _f("count", _I64),
+        _f("fraction", _F64, doc="count / matched predictions on GT of gt_class (NaN if none)"),
+    ],
+    "confusion within each superclass: predictions matched within 2 m to GT of the superclass",
+)
+BREAKDOWN_DISTANCE = _schema(
+    "breakdown_distance",
+    [
+        _f("bin_lo_m", _F64, unit="m"),
+        _f("bin_hi_m", _F64, unit="m"),
+        _f("class_name", _STR),
+        _f("num_gt", _I64),
+        _f("ap", _F64, doc="mean AP over the thresholds, LCA 0, GT and predictions in the bin"),
+    ],
+    "AP per ego-distance bin",
+)
+BREAKDOWN_VISIBILITY = _schema(
+    "breakdown_visibility",
+    [
+        _f("visibility_level", _STR),
+        _f("class_name", _STR, doc="a class, or (all)"),
+        _f("num_gt", _I64),
+        _f("num_matched", _I64),
+        _f("recall", _F64),
+    ],
+    "recall at the TP threshold per visibility level",
+)
+BREAKDOWN_SUPERCLASS = _schema(
+    "breakdown_superclass",
+    [
+        _f("superclass", _STR),
+        _f("num_gt", _I64),
+        _f("num_matched", _I64),
+        _f("recall", _F64),
+    ],
+    "recall at the TP threshold per superclass",
+)
+
 TABLES: dict[str, pa.Schema] = {
     s.metadata[b"lt3d.table"].decode(): s
     for s in (
@@ -337,6 +381,10 @@ TABLES: dict[str, pa.Schema] = {
         EVAL_DETECTIONS,
         EVAL_GT,
         METRICS_DETAILS,
+        BREAKDOWN_CONFUSION,
+        BREAKDOWN_DISTANCE,
+        BREAKDOWN_VISIBILITY,
+        BREAKDOWN_SUPERCLASS,
     )
 }
 

@@ -14,6 +14,7 @@ import pyarrow as pa
 
 from lt3d.io.parquet import write_table
 from lt3d.io.schemas import EVAL_THRESHOLDS, threshold_suffix
+from lt3d.metrics import breakdowns as bd
 from lt3d.metrics.arith import norm2_array
 from lt3d.metrics.evaluate import EvalResult, tp_errors
 from lt3d.metrics.inputs import SplitGT
@@ -118,8 +119,16 @@ def _arr(v: Any) -> pa.Array:
     return pa.array(v)
 
 
-def write_evaluation(res: EvalResult, split: SplitGT, out_dir: str | Path) -> dict[str, Path]:
-    """Write every output into ``out_dir`` at once: all files appear only if all were written."""
+BREAKDOWNS = ("confusion", "distance", "visibility", "superclass")
+
+
+def write_evaluation(
+    res: EvalResult, split: SplitGT, out_dir: str | Path, breakdowns: tuple[str, ...] = ()
+) -> dict[str, Path]:
+    """Write every output into ``out_dir`` at once: all files appear only if all were written.
+
+    ``breakdowns`` adds ``breakdown_<name>.parquet`` for each of :data:`BREAKDOWNS` named.
+    """
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
@@ -135,6 +144,17 @@ def write_evaluation(res: EvalResult, split: SplitGT, out_dir: str | Path) -> di
         write_table(details_table(res), files["metrics_details.parquet"], "metrics_details")
         write_table(det, files["eval_detections.parquet"], "eval_detections")
         write_table(gt, files["eval_gt.parquet"], "eval_gt")
+        for name in breakdowns:
+            if name not in BREAKDOWNS:
+                raise ValueError(f"unknown breakdown {name!r}; expected one of {BREAKDOWNS}")
+            table = {
+                "confusion": lambda: bd.confusion(res),
+                "distance": lambda: bd.ap_by_distance(res, split),
+                "visibility": lambda: bd.recall_by_visibility(gt),
+                "superclass": lambda: bd.recall_by_superclass(res, gt),
+            }[name]()
+            files[f"breakdown_{name}.parquet"] = tmp / f"breakdown_{name}.parquet"
+            write_table(table, files[f"breakdown_{name}.parquet"], f"breakdown_{name}")
         out.mkdir(exist_ok=True)
         final = {}
         for name, path in files.items():

@@ -19,6 +19,7 @@ def run_evaluate(
     preset: str,
     out_dir: str | Path | None = None,
     store: Store | str | Path | None = None,
+    breakdowns: tuple[str, ...] = (),
 ) -> EvalResult:
     """Evaluate a nuScenes submission JSON; write the outputs to ``out_dir`` if given.
 
@@ -36,5 +37,5 @@ def run_evaluate(
     res.summary["meta"] = sub.meta
     res.summary["dataset"] = {"name": ds.name, "fingerprint": ds.fingerprint, "split": split}
     if out_dir is not None:
-        write_evaluation(res, gt, out_dir)
+        write_evaluation(res, gt, out_dir, breakdowns)
     return res
