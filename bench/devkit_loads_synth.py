@@ -35,9 +35,20 @@ REPO = HERE.parent
 DEVKIT_PY = HERE / ".venv-devkit" / "bin" / "python"
 LT3D_BIN = REPO / ".venv" / "bin" / "lt3d"
 TABLES = (
-    "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-    "sample_annotation", "sample_data", "scene", "sensor", "visibility",
-)  # fmt: skip
+    "attribute",
+    "calibrated_sensor",
+    "category",
+    "ego_pose",
+    "instance",
+    "log",
+    "map",
+    "sample",
+    "sample_annotation",
+    "sample_data",
+    "scene",
+    "sensor",
+    "visibility",
+)
 
 
 # --- project-venv side --------------------------------------------------------------------------
@@ -76,7 +87,11 @@ def expected_counts(dataroot: Path, explicit: Path | None) -> tuple[dict[str, in
     )
     for path in candidates:
         if path.is_file():
-            return find_counts(json.loads(path.read_text())), str(path)
+            doc = json.loads(path.read_text())
+            tables = doc.get("counts", {}).get("tables") if isinstance(doc, dict) else None
+            if isinstance(tables, dict):  # lt3d_synth.json: counts.tables
+                return {k: int(v) for k, v in tables.items() if k in TABLES}, str(path)
+            return find_counts(doc), str(path)  # gen_stats.json: rows
     return None, "none"
 
 
@@ -179,8 +194,11 @@ def devkit_checks(dataroot: Path, version: str, counts: dict[str, int] | None) -
 
     channels = {s["channel"] for s in nusc.sensor}
     bad = [s["token"] for s in nusc.sample if set(s["data"]) != channels]
-    c.check(not bad, f"every sample has a keyframe for each of {len(channels)} channels",
-            f"{len(bad)} samples do not" if bad else "")  # fmt: skip
+    c.check(
+        not bad,
+        f"every sample has a keyframe for each of {len(channels)} channels",
+        f"{len(bad)} samples do not" if bad else "",
+    )
 
     # Scene -> sample chains.
     bad_scenes = 0
@@ -215,18 +233,22 @@ def devkit_checks(dataroot: Path, version: str, counts: dict[str, int] | None) -
                 or nxt["channel"] != sd["channel"]
                 or nxt["timestamp"] <= sd["timestamp"]
             )
-    c.check(bad_sd == 0, "sample_data prev/next chains are per channel and time-ordered",
-            f"{bad_sd} bad links" if bad_sd else "")  # fmt: skip
+    c.check(
+        bad_sd == 0,
+        "sample_data prev/next chains are per channel and time-ordered",
+        f"{bad_sd} bad links" if bad_sd else "",
+    )
 
-    # box_velocity.
-    tracked = [a for a in nusc.sample_annotation if a["prev"] and a["next"]][:3]
+    # box_velocity: centred differences (prev and next) first, then one-sided ones.
+    both = [a for a in nusc.sample_annotation if a["prev"] and a["next"]][:3]
+    one = [a for a in nusc.sample_annotation if bool(a["prev"]) != bool(a["next"])][:1]
     single = [
         nusc.get("sample_annotation", i["first_annotation_token"])
         for i in nusc.instance
         if i["nbr_annotations"] == 1
     ][:1]
-    c.check(bool(tracked), "there are annotations with both prev and next")
-    for ann in tracked:
+    c.check(bool(both or one), "there are tracked annotations (with prev or next)")
+    for ann in both + one:
         v = nusc.box_velocity(ann["token"])
         ok = v.shape == (3,) and bool(np.all(np.isfinite(v)))
         c.check(ok, f"box_velocity({ann['token'][:8]}) finite", np.array2string(v, precision=3))
@@ -234,31 +256,39 @@ def devkit_checks(dataroot: Path, version: str, counts: dict[str, int] | None) -
         v = nusc.box_velocity(ann["token"])
         c.check(bool(np.all(np.isnan(v))), f"box_velocity({ann['token'][:8]}) NaN for one box")
 
-    # get_sample_data on a camera and a lidar keyframe (the sample with most annotations).
+    # get_sample_data on every camera and the lidar keyframe of the sample with most boxes.
     sample = max(nusc.sample, key=lambda s: len(s["anns"]))
+    n_anns = len(sample["anns"])
     cams = sorted(ch for ch in sample["data"] if ch.startswith("CAM"))
     lidars = sorted(ch for ch in sample["data"] if ch.startswith("LIDAR"))
     has_files = any((dataroot / d).is_dir() for d in ("samples", "sweeps"))
-    for ch in (cams[:1] + lidars[:1]) or []:
-        sd_tok = sample["data"][ch]
+    cam_boxes: dict[str, int] = {}
+    for ch in cams + lidars[:1]:
         try:
-            path, boxes, intr = nusc.get_sample_data(sd_tok)
-        except Exception as exc:
+            path, boxes, intr = nusc.get_sample_data(sample["data"][ch])
+        except Exception as exc:  # a crash is the finding
             c.check(False, f"get_sample_data({ch})", f"{type(exc).__name__}: {exc}")
             continue
-        is_cam = ch.startswith("CAM")
-        shape_ok = (
-            (intr is not None and np.asarray(intr).shape == (3, 3)) if is_cam else (intr is None)
-        )
-        ok = shape_ok and (len(boxes) > 0 or not is_cam) and len(boxes) <= len(sample["anns"])
-        exists = Path(path).is_file()
-        detail = f"{len(boxes)}/{len(sample['anns'])} boxes, intrinsic "
-        c.check(ok, f"get_sample_data({ch}) keyframe", detail + ("3x3" if is_cam else "None"))
         if has_files:
-            c.check(exists, f"{ch} data file exists", str(path))
-        if not is_cam:
-            lidar_boxes = len(boxes)
-            c.check(lidar_boxes == len(sample["anns"]), "lidar keyframe returns every box")
+            c.check(Path(path).is_file(), f"{ch} data file exists", str(path))
+        if ch.startswith("CAM"):
+            ok = intr is not None and np.asarray(intr).shape == (3, 3) and len(boxes) <= n_anns
+            cam_boxes[ch] = len(boxes)
+            if not ok:
+                c.check(False, f"get_sample_data({ch}) keyframe", f"intrinsic {intr}")
+        else:
+            c.check(
+                intr is None and len(boxes) == n_anns,
+                f"get_sample_data({ch}) keyframe returns every box",
+                f"{len(boxes)}/{n_anns}",
+            )
+    if cams:
+        seen = sum(cam_boxes.values())
+        c.check(
+            len(cam_boxes) == len(cams) and (seen > 0 or n_anns == 0),
+            f"get_sample_data on the {len(cams)} camera keyframes",
+            f"boxes in image {cam_boxes} of {n_anns}",
+        )
     if lidars:
         sd = nusc.get("sample_data", sample["data"][lidars[0]])
         if sd["prev"]:
@@ -266,9 +296,11 @@ def devkit_checks(dataroot: Path, version: str, counts: dict[str, int] | None) -
             if not sweep["is_key_frame"]:
                 try:
                     _, boxes, _ = nusc.get_sample_data(sweep["token"])
-                    c.check(len(boxes) == len(sample["anns"]),
-                            f"get_sample_data({lidars[0]} sweep) interpolates boxes",
-                            f"{len(boxes)} boxes")  # fmt: skip
+                    c.check(
+                        len(boxes) == len(sample["anns"]),
+                        f"get_sample_data({lidars[0]} sweep) interpolates boxes",
+                        f"{len(boxes)} boxes",
+                    )
                 except Exception as exc:
                     c.check(False, "get_sample_data(sweep)", f"{type(exc).__name__}: {exc}")
     if not cams:

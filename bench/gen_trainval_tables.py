@@ -253,8 +253,9 @@ def channel_sweeps(sweeps_per_sample: float) -> list[float]:
 
 def interval_counts(rate: float, n_intervals: int, phase: float) -> np.ndarray:
     """Integer sweep counts for consecutive intervals whose running mean is rate."""
-    edges = np.floor(np.arange(n_intervals + 1) * rate + phase)
-    return np.diff(edges).astype(np.int64)
+    edges = np.floor(np.arange(n_intervals + 1) * rate + phase).astype(np.int64)
+    counts: np.ndarray = np.diff(edges)
+    return counts
 
 
 def scene_names(n: int) -> list[str]:
@@ -401,11 +402,11 @@ def generate(dataroot: Path, cfg: Config, verbose: bool = True) -> dict[str, Any
         }
         for j in range(len(LOCATIONS))
     ]
-    maps = [m for m in maps if m["log_tokens"]]
+    maps = [rec for rec in maps if rec["log_tokens"]]
     rows["map"] = write_small(table_root / "map.json", maps)
     png = png_placeholder()
-    for m in maps:
-        (dataroot / m["filename"]).write_bytes(png)
+    for rec in maps:
+        (dataroot / str(rec["filename"])).write_bytes(png)
 
     # Per-log calibration (the same for every scene of a log), one calibrated_sensor row per
     # (scene, channel) as in the real trainval (850 x 12 = 10,200 rows).
@@ -413,9 +414,13 @@ def generate(dataroot: Path, cfg: Config, verbose: bool = True) -> dict[str, Any
     for _ in range(n_logs):
         per_ch = []
         for ch, mod, _off, _sw in CHANNELS:
-            (tx, ty, tz), yaw_deg = MOUNTS[ch]
+            (mx, my, mz), yaw_deg = MOUNTS[ch]
             jit = grng.normal(0.0, 0.01, size=3)
-            trans = [round(tx + jit[0], 6), round(ty + jit[1], 6), round(tz + jit[2], 6)]
+            mount = [
+                round(float(mx + jit[0]), 6),
+                round(float(my + jit[1]), 6),
+                round(float(mz + jit[2]), 6),
+            ]
             if mod == "camera":
                 yaw = np.deg2rad(CAMERA_YAW_DEG[ch] + grng.normal(0.0, 0.3))
                 qz = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
@@ -423,7 +428,7 @@ def generate(dataroot: Path, cfg: Config, verbose: bool = True) -> dict[str, Any
             else:
                 yaw = np.deg2rad(yaw_deg + grng.normal(0.0, 0.3))
                 q = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-            per_ch.append((trans, [float(v) for v in q / np.linalg.norm(q)]))
+            per_ch.append((mount, [float(v) for v in q / np.linalg.norm(q)]))
         log_calib.append(per_ch)
 
     cat_w = np.array([c[1] for c in CATEGORIES], dtype=float)
@@ -511,12 +516,12 @@ def generate(dataroot: Path, cfg: Config, verbose: bool = True) -> dict[str, Any
         for ci, (_ch, mod, off, _base) in enumerate(CHANNELS):
             jitter = 0 if mod == "lidar" else rng.integers(-3_000, 3_000, size=n)
             kt = sample_ts + off + jitter
-            m = interval_counts(sweeps[ci], n - 1, float(rng.random()))
-            n_sw = int(m.sum())
+            per_iv = interval_counts(sweeps[ci], n - 1, float(rng.random()))
+            n_sw = int(per_iv.sum())
             # Sweep j (1..m_k) of interval k lies at fraction j / (m_k + 1) between keyframes.
-            iv = np.repeat(np.arange(n - 1), m)
-            j = np.arange(n_sw) - np.repeat(np.cumsum(m) - m, m) + 1
-            sw = kt[iv] + ((kt[iv + 1] - kt[iv]) * j / (m[iv] + 1)).astype(np.int64)
+            iv = np.repeat(np.arange(n - 1), per_iv)
+            j = np.arange(n_sw) - np.repeat(np.cumsum(per_iv) - per_iv, per_iv) + 1
+            sw = kt[iv] + ((kt[iv + 1] - kt[iv]) * j / (per_iv[iv] + 1)).astype(np.int64)
             ts_all = np.concatenate([kt, sw])
             order = np.argsort(ts_all, kind="stable")
             ts_c = ts_all[order]

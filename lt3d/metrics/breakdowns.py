@@ -61,8 +61,11 @@ def confusion(res: EvalResult, dist_th: float = 2.0) -> pa.Table:
 
 def ap_by_distance(res: EvalResult, split: SplitGT,
                    bins: tuple[tuple[float, float], ...] = DISTANCE_BINS_M) -> pa.Table:
-    """Per-class mean AP over the thresholds (LCA 0) with GT and predictions restricted to each
-    ego-distance bin ``[lo, hi)``; rows (bin_lo_m, bin_hi_m, class_name, num_gt, ap)."""
+    """Per-class mean AP over the thresholds (LCA 0) in each ego-distance bin ``[lo, hi)``.
+
+    GT and predictions are both restricted to the bin. Rows (bin_lo_m, bin_hi_m, class_name,
+    num_gt, ap).
+    """
     rows: dict[str, list[object]] = {k: [] for k in ("bin_lo_m", "bin_hi_m", "class_name",
                                                      "num_gt", "ap")}
     names = res.preset.class_names
