@@ -25,7 +25,7 @@ def _fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cove
 
     def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
         d = ir.DoubleType()
-        fn = cgutils.get_or_insert_function(
+        fn = cgutils.get_or_insert_function(  # type: ignore[no-untyped-call]
             builder.module, ir.FunctionType(d, [d, d, d]), "llvm.fma.f64"
         )
         return builder.call(fn, args)
@@ -37,9 +37,9 @@ def _fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cove
 def norm2(x: float, y: float, mode: int) -> float:  # pragma: no cover - compiled
     """Norm of (x, y): mode 0 plain, 1 ``sqrt(fma(y, y, x*x))``, 2 ``sqrt(fma(x, x, y*y))``."""
     if mode == 1:
-        return float(np.sqrt(_fma(y, y, x * x)))
+        return float(np.sqrt(_fma(y, y, x * x)))  # type: ignore[call-arg]
     if mode == 2:
-        return float(np.sqrt(_fma(x, x, y * y)))
+        return float(np.sqrt(_fma(x, x, y * y)))  # type: ignore[call-arg]
     return float(np.sqrt(x * x + y * y))
 
 
