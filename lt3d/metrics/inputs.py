@@ -193,6 +193,18 @@ def _float(v: Any, where: str, field: str, path: str) -> float:
     return float(v)
 
 
+def _score(box: dict[str, Any], where: str, path: str) -> float:
+    """The devkit's ``DetectionBox.deserialize``: -1.0 when absent, else ``float(value)``."""
+    if "detection_score" not in box:
+        return -1.0
+    v = box["detection_score"]
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        raise InputError(f"expected a number, got {v!r:.40}", file=path, record=where,
+                         field="detection_score") from None
+
+
 def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Submission:
     """Read and validate a nuScenes detection submission against the split.
 
@@ -298,7 +310,10 @@ def _from_columns(raw: RawSubmission, split: SplitGT, preset: EvalPreset, path: 
             record=where(int(bad[0])),
             field="attribute_name",
         )
-    score = t.column("detection_score").to_numpy().astype(np.float64)
+    score_col = t.column("detection_score")
+    if score_col.null_count:
+        raise FastPathError("missing scores: the exact reader applies the devkit's default")
+    score = score_col.to_numpy().astype(np.float64)
     sample = (
         np.array([index[k] for k in keys], dtype=np.int64)[raw.box_sample]
         if n
@@ -414,7 +429,7 @@ def _load_slow(path: str, split: SplitGT, preset: EvalPreset) -> Submission:
             iis[k] = i
             cls[k] = classes[name]
             attr[k] = attrs[a] if a != "" else -1
-            score[k] = _float(b.get("detection_score"), where, "detection_score", path)
+            score[k] = _score(b, where, path)
             k += 1
     boxes_ = EvalBoxes(
         sample=sample,
