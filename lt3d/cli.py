@@ -66,12 +66,13 @@ def synth(
 
     try:
         summary = generate(dataroot, scenes=scenes, samples_per_scene=samples_per_scene, seed=seed)
-    except (LT3DError, ValueError) as exc:
+    except (LT3DError, ValueError, FileExistsError) as exc:
         raise _fail(exc) from None
-    counts = summary.get("counts", {})
+    tables = summary.get("counts", {}).get("tables", {})
     console.print(
-        f"synthetic world (simulated) written to {dataroot}: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()) if isinstance(v, int))
+        f"synthetic world (simulated, seed {seed}) written to {dataroot}: "
+        + ", ".join(f"{k} {tables[k]}" for k in ("scene", "sample", "sample_annotation",
+                                                   "sample_data") if k in tables)
     )
 
 
@@ -92,6 +93,9 @@ def ingest_nuscenes_cmd(
     check_files: Annotated[
         bool, typer.Option("--check-files", help="Also check that every sensor file exists.")
     ] = False,
+    sweeps: Annotated[
+        bool, typer.Option("--sweeps", help="Also ingest non-key-frame sample_data (sweeps).")
+    ] = False,
 ) -> None:
     """Ingest nuScenes v1.0 tables into the store as Parquet."""
     from lt3d.data import SplitLists
@@ -105,7 +109,13 @@ def ingest_nuscenes_cmd(
             except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
                 raise LT3DError(f"{splits}: expected a split-lists JSON file ({exc})") from None
         result = ingest_nuscenes(
-            dataroot, version, store, name=name, splits=split_lists, check_files=check_files
+            dataroot,
+            version,
+            store,
+            name=name,
+            splits=split_lists,
+            check_files=check_files,
+            sweeps=sweeps,
         )
     except LT3DError as exc:
         raise _fail(exc) from None

@@ -15,8 +15,19 @@ from lt3d.errors import SchemaError
 from lt3d.io.schemas import SCHEMA_VERSION, schema_of
 
 # Fixed writer options: the same table gives the same bytes.
-_WRITE_OPTS = {"compression": "zstd", "compression_level": 3}
+_WRITE_OPTS = {"compression": "zstd", "compression_level": 1}
 _ROW_GROUP = 256 * 1024
+_HIGH_CARDINALITY = ("token", "prev", "next", "file_path")
+
+
+def _dictionary_columns(schema: pa.Schema) -> list[str]:
+    """String columns worth dictionary-encoding (not tokens, pointers or paths)."""
+    return [
+        f.name
+        for f in schema
+        if (pa.types.is_string(f.type) or pa.types.is_list(f.type))
+        and not f.name.endswith(_HIGH_CARDINALITY)
+    ]
 
 
 def conform(table: pa.Table | pa.RecordBatch, name: str, *, origin: str = "table") -> pa.Table:
@@ -70,7 +81,13 @@ def write_table(table: pa.Table, path: str | Path, name: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_path(path)
     try:
-        pq.write_table(data, tmp, row_group_size=_ROW_GROUP, **_WRITE_OPTS)
+        pq.write_table(
+            data,
+            tmp,
+            row_group_size=_ROW_GROUP,
+            use_dictionary=_dictionary_columns(data.schema),
+            **_WRITE_OPTS,
+        )
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -101,8 +118,9 @@ class _BatchWriter:
     def __init__(self, tmp: Path, name: str, origin: str) -> None:
         self._name = name
         self._origin = origin
+        schema = schema_of(name)
         self._writer: pq.ParquetWriter | None = pq.ParquetWriter(
-            tmp, schema_of(name), **_WRITE_OPTS
+            tmp, schema, use_dictionary=_dictionary_columns(schema), **_WRITE_OPTS
         )
         self.rows = 0
 

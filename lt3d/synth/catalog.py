@@ -92,6 +92,7 @@ class Category:
     row_gap_m: tuple[float, float]
     rack_bikes: tuple[int, int]
     yaw_offset_rad: float
+    placement_ahead_m: float | None
     reflectivity: float
     palette: dict[str, tuple[RGB, ...]]
     behaviours: tuple[Behaviour, ...]
@@ -256,6 +257,9 @@ def _parse_category(name: str, raw: dict[str, Any]) -> Category:
         row_gap_m=_pair(raw.get("row_gap_m", [0.0, 0.0]), what + ".row_gap_m"),
         rack_bikes=_int_pair(raw.get("rack_bikes", [0, 0]), what + ".rack_bikes"),
         yaw_offset_rad=float(raw.get("yaw_offset_rad", 0.0)),
+        placement_ahead_m=(
+            None if raw.get("placement_ahead_m") is None else float(raw["placement_ahead_m"])
+        ),
         reflectivity=float(raw["reflectivity"]),
         palette=palette,
         behaviours=behaviours,

@@ -5,6 +5,12 @@ Layout under ``DATAROOT``: ``<version>/*.json`` (the 13 tables), ``samples/LIDAR
 Everything is a function of the seed: tokens are hashes of (seed, table, key), random draws come
 from generators seeded by (seed, scene[, sample]), nothing reads the clock, JSON is written in a
 fixed order and JPEGs with a fixed quality, so the same seed gives the same bytes.
+
+Keyframes only (no intermediate sweeps, no radar: ``num_radar_pts`` is 0). Each keyframe has one
+LIDAR_TOP sweep at the sample timestamp and six images staggered as in the real rig, each
+``sample_data`` with its own ``ego_pose`` (same token, as in nuScenes). ``num_lidar_pts`` is the
+number of written (float32) points inside the annotation box; the visibility level bins the
+annotation's visible pixels over its unoccluded pixels, both summed over the six cameras.
 """
 
 from __future__ import annotations

@@ -429,6 +429,8 @@ class _Placer:
         rng, road, world = self.rng, self.road, self.world
         t_star = float(rng.uniform(self.times_s[0], self.times_s[-1]))
         ahead = world.rare_placement_ahead_m if rare else world.placement_ahead_m
+        if cat.placement_ahead_m is not None:
+            ahead = min(ahead, cat.placement_ahead_m)
         s_star = float(self.ego.s_at(np.array([t_star]))[0] + rng.uniform(-ahead, ahead))
         speed = float(rng.uniform(*beh.speed_mps))
         moving = speed > 0.0

@@ -33,6 +33,7 @@ import logging
 import os
 import shutil
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -197,6 +198,8 @@ VECTORS = (
 )
 
 _BATCH_ROWS = 128 * 1024
+# Load order: the biggest tables first, so that two loaders stay busy.
+_SIZE_RANK = {"sample_data": 3, "sample_annotation": 2, "ego_pose": 1}
 
 
 @dataclass
@@ -229,19 +232,36 @@ class _Reader:
         return tuple(rows[0]) if rows else None
 
     # -- loading --------------------------------------------------------------------------
-    def load(self, table: str) -> None:
+    def load(self, table: str, where: str | None = None) -> None:
+        """Create the DuckDB table ``table`` from its JSON file (on its own cursor)."""
         path = self.dir / f"{table}.json"
         if not path.is_file():
             raise InputError(f"missing table {table}.json", file=str(path))
         cols = ", ".join(f"{k!r}: '{v}'" for k, v in TABLE_COLUMNS[table].items())
+        cur = self.con.cursor()
         try:
-            self.con.execute(
+            cur.execute(
                 f"create table {table} as select * from read_json($path, format='array', "
-                f"columns={{{cols}}}, maximum_object_size=268435456)",
+                f"columns={{{cols}}}, maximum_object_size=268435456)"
+                + (f" where {where}" if where else ""),
                 {"path": str(path)},
             )
         except duckdb.Error as exc:
             raise self._diagnose(path, exc) from None
+        finally:
+            cur.close()
+
+    def load_all(self, sweeps: bool) -> None:
+        """Load every table, the big ones in parallel; raise the first error in table order."""
+        where = {"sample_data": None if sweeps else "is_key_frame is distinct from false"}
+        order = sorted(TABLE_COLUMNS, key=lambda t: -_SIZE_RANK.get(t, 0))
+        with ThreadPoolExecutor(max_workers=max(1, min(2, os.cpu_count() or 1))) as pool:
+            futures = {t: pool.submit(self.load, t, where.get(t)) for t in order}
+            errors = {t: f.exception() for t, f in futures.items()}
+        for table in TABLE_COLUMNS:
+            exc = errors[table]
+            if exc is not None:
+                raise exc
 
     @staticmethod
     def _diagnose(path: Path, exc: Exception) -> InputError:
@@ -293,15 +313,15 @@ class _Reader:
         return str(token) if token is not None else f"#{rowid}"
 
     def check_required(self, table: str) -> None:
-        for col in REQUIRED[table]:
-            row = self._first(
-                f"select rowid from {table} where {col} is null order by rowid limit 1"
-            )
-            if row is not None:
+        cols = REQUIRED[table]
+        aggs = ", ".join(f"min(rowid) filter (where {c} is null)" for c in cols)
+        row = self._first(f"select {aggs} from {table}")
+        for col, rowid in zip(cols, row or (), strict=False):
+            if rowid is not None:
                 raise InputError(
                     "required field is missing or null",
                     file=self.file(table),
-                    record=self._record(table, row[0]),
+                    record=self._record(table, rowid),
                     field=col,
                 )
 
@@ -413,9 +433,11 @@ class _Reader:
                 field="filename",
             )
 
-    def dangling_pointers(self) -> dict[str, int]:
+    def dangling_pointers(self, sweeps: bool) -> dict[str, int]:
         counts: dict[str, int] = {}
         for table, col, target in POINTERS:
+            if table == "sample_data" and not sweeps:
+                continue  # key frames point to sweeps, which are not loaded
             row = self._first(
                 f"select count(*) from {table} c anti join {target} p on c.{col} = p.token "
                 f"where {_blank_to_null('c.' + col)} is not null"
@@ -438,8 +460,9 @@ def ingest_nuscenes(
     *,
     name: str | None = None,
     splits: SplitLists | None = None,
-    memory_limit: str = "4GB",
+    memory_limit: str = "2GB",
     check_files: bool = False,
+    sweeps: bool = False,
 ) -> IngestResult:
     """Ingest a nuScenes-format dataset version into the store as ``nuscenes-<version>``.
 
@@ -450,6 +473,8 @@ def ingest_nuscenes(
         name: dataset name in the store; default ``nuscenes-<version>``.
         splits: scene-name split lists; default the official nuScenes lists.
         memory_limit: DuckDB memory limit; beyond it DuckDB spills to the staging folder.
+        sweeps: also ingest the non-key-frame sample_data records into ``sweeps`` (for
+            multi-sweep LiDAR); by default only key frames are kept and ``sweeps`` is empty.
         check_files: also check that every sensor file exists inside the dataset root
             (metadata-only downloads leave this off; stages that read files check them).
 
@@ -476,7 +501,7 @@ def ingest_nuscenes(
         )
         con.execute(f"set threads = {max(1, os.cpu_count() or 1)}")
         try:
-            counts, warnings = _build(con, table_dir, staging, split_lists, primary)
+            counts, warnings = _build(con, table_dir, staging, split_lists, primary, sweeps)
         finally:
             con.close()
         shutil.rmtree(staging / ".duckdb_tmp", ignore_errors=True)
@@ -496,6 +521,7 @@ def ingest_nuscenes(
             "taxonomies": list(TAXONOMIES),
             "splits_provenance": split_lists.provenance,
             "counts": counts,
+            "sweeps_ingested": sweeps,
             "warnings": warnings,
             "table_sha256": digests,
             "fingerprint": fingerprint,
@@ -569,10 +595,10 @@ def _build(
     out: Path,
     split_lists: SplitLists,
     primary: tuple[str, ...],
+    sweeps: bool,
 ) -> tuple[dict[str, int], dict[str, Any]]:
     r = _Reader(con, table_dir)
-    for table in TABLE_COLUMNS:
-        r.load(table)
+    r.load_all(sweeps)
     for table in TABLE_COLUMNS:
         r.check_required(table)
         r.check_unique(table)
@@ -585,7 +611,7 @@ def _build(
     r.check_paths()
 
     warnings: dict[str, Any] = {}
-    dangling = r.dangling_pointers()
+    dangling = r.dangling_pointers(sweeps)
     if dangling:
         warnings["dangling_pointers"] = dangling
     frac = {}
@@ -681,6 +707,17 @@ def _build(
     counts["scenes"] = scenes.num_rows
 
     # -- sensors and sweeps (streamed) ----------------------------------------------------
+    resolve = sweeps and any(k.startswith("sample_data.") for k in dangling)
+    if resolve:
+        links = "p.token prev, n.token next"
+        joins = (
+            "left join sample_data p on p.token = nullif(sd.prev, '') "
+            "left join sample_data n on n.token = nullif(sd.next, '')"
+        )
+    else:
+        # Resolved already (no dangling pointer), or pointing to sweeps that are not ingested.
+        links = "nullif(sd.prev, '') prev, nullif(sd.next, '') next"
+        joins = ""
     for table, key in (("sensors", "true"), ("sweeps", "false")):
         reader = con.sql(
             f"""
@@ -697,14 +734,13 @@ def _build(
                    cs.rotation[4] sensor_qz,
                    case when len(cs.camera_intrinsic) = 3 then flatten(cs.camera_intrinsic)
                         else null end camera_intrinsic,
-                   p.token prev, n.token next,
+                   {links},
                    sd.ego_pose_token, sd.calibrated_sensor_token
             from sample_data sd
             join ego_pose e on e.token = sd.ego_pose_token
             join calibrated_sensor cs on cs.token = sd.calibrated_sensor_token
             join sensor se on se.token = cs.sensor_token
-            left join sample_data p on p.token = nullif(sd.prev, '')
-            left join sample_data n on n.token = nullif(sd.next, '')
+            {joins}
             where sd.is_key_frame = {key}
             order by sd.rowid
             """
@@ -713,6 +749,8 @@ def _build(
             for batch in reader:
                 w.write(batch)
         counts[table] = w.rows
+    # The poses are in sensors/sweeps now; free their memory before the annotations.
+    con.execute("drop table keyframe_lidar; drop table sample_data; drop table ego_pose")
 
     # -- annotations ----------------------------------------------------------------------
     ann = con.sql(

@@ -35,7 +35,7 @@ def _assert_store_clean(store: Path) -> None:
 # -- the happy path ---------------------------------------------------------------------
 def test_minimal_tables(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> None:
     root = _write(tmp_path / "src", nusc_tables())
-    res = ingest_nuscenes(root, "v1.0-mini", tmp_path / "store")
+    res = ingest_nuscenes(root, "v1.0-mini", tmp_path / "store", sweeps=True)
     assert res.name == "nuscenes-v1.0-mini"
     assert res.counts == {"samples": 6, "scenes": 2, "sensors": 12, "sweeps": 6,
                           "annotations": 10}
@@ -76,6 +76,21 @@ def test_minimal_tables(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> No
     assert math.isnan(adult["vx_m_per_s"])  # no neighbours
     rack = next(a for a in ann if a["raw_category"] == "static_object.bicycle_rack")
     assert rack["class_nuscenes_lt3d"] is None and rack["num_lidar_pts"] == 0
+
+
+def test_key_frames_only_by_default(
+    tmp_path: Path, nusc_tables: Callable[[], Tables]
+) -> None:
+    tables = nusc_tables()
+    root = _write(tmp_path / "src", tables)
+    res = ingest_nuscenes(root, "v1.0-mini", tmp_path / "store")
+    assert res.counts["sweeps"] == 0 and res.counts["sensors"] == 12
+    ds = Store(tmp_path / "store").open_dataset(res.name)
+    assert ds.manifest["sweeps_ingested"] is False
+    assert "dangling_pointers" not in res.warnings  # key frames pointing to sweeps is fine
+    with_sweeps = ingest_nuscenes(root, "v1.0-mini", tmp_path / "s2", sweeps=True)
+    a = Store(tmp_path / "s2").open_dataset(with_sweeps.name).read("sensors")
+    assert a.equals(ds.read("sensors"))  # the key frames do not depend on the option
 
 
 def test_velocity_exactly_as_devkit(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> None:
@@ -141,13 +156,13 @@ def test_check_files(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> None:
     tables = nusc_tables()
     root = _write(tmp_path / "src", tables)
     with pytest.raises(InputError, match=r"18 sensor file\(s\) missing") as exc:
-        ingest_nuscenes(root, "v1.0-mini", tmp_path / "s", check_files=True)
+        ingest_nuscenes(root, "v1.0-mini", tmp_path / "s", check_files=True, sweeps=True)
     assert exc.value.field == "filename"
     _assert_store_clean(tmp_path / "s")
     for sd in tables["sample_data"]:
         (root / sd["filename"]).parent.mkdir(parents=True, exist_ok=True)
         (root / sd["filename"]).write_bytes(b"")
-    ingest_nuscenes(root, "v1.0-mini", tmp_path / "s", check_files=True)
+    ingest_nuscenes(root, "v1.0-mini", tmp_path / "s", check_files=True, sweeps=True)
     # A symlink that leaves the root is refused even though the file exists.
     outside = tmp_path / "outside.bin"
     outside.write_bytes(b"x")
@@ -156,6 +171,11 @@ def test_check_files(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> None:
     link.symlink_to(outside)
     with pytest.raises(InputError, match="resolves outside the dataset root"):
         ingest_nuscenes(root, "v1.0-mini", tmp_path / "s2", check_files=True)
+    # Only the ingested files are checked: a missing sweep does not matter without sweeps.
+    link.unlink()
+    link.write_bytes(b"")
+    (root / tables["sample_data"][2]["filename"]).unlink()  # a sweep
+    ingest_nuscenes(root, "v1.0-mini", tmp_path / "s3", check_files=True)
 
 
 # -- tolerated defects ------------------------------------------------------------------
@@ -209,8 +229,8 @@ BAD_CASES: list[tuple[str, Callable[[Tables], None], str, int | None, str | None
      "sample_data.json", 1, "sample_token", "no sample record"),
     ("sample_data->ego_pose", _set("sample_data", 0, "ego_pose_token", "x" * 32),
      "sample_data.json", 0, "ego_pose_token", "no ego_pose record"),
-    ("sample_data->calibrated_sensor", _set("sample_data", 2, "calibrated_sensor_token", "x"),
-     "sample_data.json", 2, "calibrated_sensor_token", "no calibrated_sensor record"),
+    ("sample_data->calibrated_sensor", _set("sample_data", 3, "calibrated_sensor_token", "x"),
+     "sample_data.json", 3, "calibrated_sensor_token", "no calibrated_sensor record"),
     ("annotation->sample", _set("sample_annotation", 3, "sample_token", "x"),
      "sample_annotation.json", 3, "sample_token", "no sample record"),
     ("annotation->instance", _set("sample_annotation", 0, "instance_token", "x"),
@@ -233,7 +253,7 @@ BAD_CASES: list[tuple[str, Callable[[Tables], None], str, int | None, str | None
     ("missing-field", _drop, "sample.json", 0, "scene_token", "missing or null"),
     ("path-escapes-root", _set("sample_data", 4, "filename", "samples/../../etc/passwd"),
      "sample_data.json", 4, "filename", "stay inside the dataset root"),
-    ("absolute-path", _set("sample_data", 5, "filename", "/etc/passwd"), "sample_data.json", 5,
+    ("absolute-path", _set("sample_data", 0, "filename", "/etc/passwd"), "sample_data.json", 0,
      "filename", "stay inside the dataset root"),
     ("bad-intrinsic", _set("calibrated_sensor", 1, "camera_intrinsic", [[1.0, 0.0], [0.0]]),
      "calibrated_sensor.json", 1, "camera_intrinsic", "3x3 matrix"),
@@ -301,7 +321,7 @@ def test_missing_table(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> Non
 def test_lyft_tables(tmp_path: Path) -> None:
     """Real, truncated Lyft tables in the nuScenes schema (tests/fixtures/README.md)."""
     src = FIXTURES / "lyft_v1.01"
-    res = ingest_nuscenes(src, "v1.01-train", tmp_path / "s")
+    res = ingest_nuscenes(src, "v1.01-train", tmp_path / "s", sweeps=True)
     assert res.counts == {"samples": 1, "scenes": 1, "sensors": 10, "sweeps": 0,
                           "annotations": 4}
     # Truncated export: every chain pointer dangles; Lyft categories are not nuScenes ones.
