@@ -228,8 +228,28 @@ class _Reader:
         return str(self.dir / f"{table}.json")
 
     def _first(self, sql: str, params: Mapping[str, Any] | None = None) -> tuple[Any, ...] | None:
-        rows = self.con.execute(sql, params or {}).fetchall()
+        cur = self.con.cursor()  # one cursor per query: checks run on several threads
+        try:
+            rows = cur.execute(sql, params or {}).fetchall()
+        finally:
+            cur.close()
         return tuple(rows[0]) if rows else None
+
+    def check_table(self, table: str) -> None:
+        """The checks that need only this table: required fields, unique tokens, vectors."""
+        self.check_required(table)
+        self.check_unique(table)
+        for t, col, n, kind in VECTORS:
+            if t == table:
+                self.check_vector(t, col, n, kind)
+        if table == "calibrated_sensor":
+            self.check_intrinsics()
+        if table == "sample_data":
+            self.check_paths()
+
+    def load_and_check(self, table: str, where: str | None) -> None:
+        self.load(table, where)
+        self.check_table(table)
 
     # -- loading --------------------------------------------------------------------------
     def load(self, table: str, where: str | None = None) -> None:
@@ -252,11 +272,11 @@ class _Reader:
             cur.close()
 
     def load_all(self, sweeps: bool) -> None:
-        """Load every table, the big ones in parallel; raise the first error in table order."""
+        """Load and check every table, two at a time; raise the first error in table order."""
         where = {"sample_data": None if sweeps else "is_key_frame is distinct from false"}
         order = sorted(TABLE_COLUMNS, key=lambda t: -_SIZE_RANK.get(t, 0))
         with ThreadPoolExecutor(max_workers=max(1, min(2, os.cpu_count() or 1))) as pool:
-            futures = {t: pool.submit(self.load, t, where.get(t)) for t in order}
+            futures = {t: pool.submit(self.load_and_check, t, where.get(t)) for t in order}
             errors = {t: f.exception() for t, f in futures.items()}
         for table in TABLE_COLUMNS:
             exc = errors[table]
@@ -598,17 +618,10 @@ def _build(
     sweeps: bool,
 ) -> tuple[dict[str, int], dict[str, Any]]:
     r = _Reader(con, table_dir)
-    r.load_all(sweeps)
-    for table in TABLE_COLUMNS:
-        r.check_required(table)
-        r.check_unique(table)
+    r.load_all(sweeps)  # also runs the per-table checks, table by table as they load
     for child, col, parent in REFERENCES:
         r.check_reference(child, col, parent)
     r.check_attribute_refs()
-    for table, col, n, kind in VECTORS:
-        r.check_vector(table, col, n, kind)
-    r.check_intrinsics()
-    r.check_paths()
 
     warnings: dict[str, Any] = {}
     dangling = r.dangling_pointers(sweeps)
@@ -718,42 +731,61 @@ def _build(
         # Resolved already (no dangling pointer), or pointing to sweeps that are not ingested.
         links = "nullif(sd.prev, '') prev, nullif(sd.next, '') next"
         joins = ""
-    for table, key in (("sensors", "true"), ("sweeps", "false")):
-        reader = con.sql(
-            f"""
-            select sd.token sample_data_token, sd.sample_token, se.channel, se.modality,
-                   sd.is_key_frame, round(sd.timestamp)::bigint timestamp_us,
-                   sd.filename file_path, sd.fileformat,
-                   nullif(sd.width, 0)::integer width_px, nullif(sd.height, 0)::integer height_px,
-                   e.translation[1] ego_tx_m, e.translation[2] ego_ty_m, e.translation[3] ego_tz_m,
-                   e.rotation[1] ego_qw, e.rotation[2] ego_qx, e.rotation[3] ego_qy,
-                   e.rotation[4] ego_qz,
-                   cs.translation[1] sensor_tx_m, cs.translation[2] sensor_ty_m,
-                   cs.translation[3] sensor_tz_m,
-                   cs.rotation[1] sensor_qw, cs.rotation[2] sensor_qx, cs.rotation[3] sensor_qy,
-                   cs.rotation[4] sensor_qz,
-                   case when len(cs.camera_intrinsic) = 3 then flatten(cs.camera_intrinsic)
-                        else null end camera_intrinsic,
-                   {links},
-                   sd.ego_pose_token, sd.calibrated_sensor_token
-            from sample_data sd
-            join ego_pose e on e.token = sd.ego_pose_token
-            join calibrated_sensor cs on cs.token = sd.calibrated_sensor_token
-            join sensor se on se.token = cs.sensor_token
-            {joins}
-            where sd.is_key_frame = {key}
-            order by sd.rowid
-            """
-        ).to_arrow_reader(batch_size=_BATCH_ROWS)
-        with table_writer(out / f"{table}.parquet", table) as w:
-            for batch in reader:
-                w.write(batch)
-        counts[table] = w.rows
+    def write_sensor_tables() -> dict[str, int]:
+        cur = con.cursor()
+        rows: dict[str, int] = {}
+        try:
+            for table, key in (("sensors", "true"), ("sweeps", "false")):
+                reader = cur.sql(
+                    f"""
+                    select sd.token sample_data_token, sd.sample_token, se.channel,
+                           se.modality, sd.is_key_frame,
+                           round(sd.timestamp)::bigint timestamp_us,
+                           sd.filename file_path, sd.fileformat,
+                           nullif(sd.width, 0)::integer width_px,
+                           nullif(sd.height, 0)::integer height_px,
+                           e.translation[1] ego_tx_m, e.translation[2] ego_ty_m,
+                           e.translation[3] ego_tz_m,
+                           e.rotation[1] ego_qw, e.rotation[2] ego_qx, e.rotation[3] ego_qy,
+                           e.rotation[4] ego_qz,
+                           cs.translation[1] sensor_tx_m, cs.translation[2] sensor_ty_m,
+                           cs.translation[3] sensor_tz_m,
+                           cs.rotation[1] sensor_qw, cs.rotation[2] sensor_qx,
+                           cs.rotation[3] sensor_qy, cs.rotation[4] sensor_qz,
+                           case when len(cs.camera_intrinsic) = 3
+                                then flatten(cs.camera_intrinsic) else null end camera_intrinsic,
+                           {links},
+                           sd.ego_pose_token, sd.calibrated_sensor_token
+                    from sample_data sd
+                    join ego_pose e on e.token = sd.ego_pose_token
+                    join calibrated_sensor cs on cs.token = sd.calibrated_sensor_token
+                    join sensor se on se.token = cs.sensor_token
+                    {joins}
+                    where sd.is_key_frame = {key}
+                    order by sd.rowid
+                    """
+                ).to_arrow_reader(batch_size=_BATCH_ROWS)
+                with table_writer(out / f"{table}.parquet", table) as w:
+                    for batch in reader:
+                        w.write(batch)
+                rows[table] = w.rows
+        finally:
+            cur.close()
+        return rows
+
+    counts.update(write_sensor_tables())
     # The poses are in sensors/sweeps now; free their memory before the annotations.
     con.execute("drop table keyframe_lidar; drop table sample_data; drop table ego_pose")
+    _write_annotations(con, out, counts, warnings)
+    return counts, warnings
 
+
+def _write_annotations(
+    con: duckdb.DuckDBPyConnection, out: Path, counts: dict[str, int], warnings: dict[str, Any]
+) -> None:
     # -- annotations ----------------------------------------------------------------------
-    ann = con.sql(
+    cur = con.cursor()
+    ann = cur.sql(
         """
         select a.token annotation_token, a.sample_token, s.scene_token, a.instance_token,
                a.rowid table_index, c.name raw_category,
@@ -776,12 +808,12 @@ def _build(
         order by a.rowid
         """
     ).to_arrow_table()
-    attributes = con.sql("select token, name from attribute order by rowid").to_arrow_table()
+    attributes = cur.sql("select token, name from attribute order by rowid").to_arrow_table()
+    cur.close()
     ann, ann_warn = _finish_annotations(ann, attributes)
     warnings.update(ann_warn)
     write_table(ann, out / "annotations.parquet", "annotations")
     counts["annotations"] = ann.num_rows
-    return counts, warnings
 
 
 def box_velocity(
