@@ -71,8 +71,11 @@ def synth(
     tables = summary.get("counts", {}).get("tables", {})
     console.print(
         f"synthetic world (simulated, seed {seed}) written to {dataroot}: "
-        + ", ".join(f"{k} {tables[k]}" for k in ("scene", "sample", "sample_annotation",
-                                                   "sample_data") if k in tables)
+        + ", ".join(
+            f"{k} {tables[k]}"
+            for k in ("scene", "sample", "sample_annotation", "sample_data")
+            if k in tables
+        )
     )
 
 
@@ -195,11 +198,16 @@ def evaluate(
     """Evaluate a submission: metrics_summary.json, curves and per-box tables for SQL."""
     from lt3d.metrics.run import run_evaluate
 
-    flags = {"confusion": confusion, "distance": by_distance, "visibility": by_visibility,
-             "superclass": by_superclass}
+    flags = {
+        "confusion": confusion,
+        "distance": by_distance,
+        "visibility": by_visibility,
+        "superclass": by_superclass,
+    }
     try:
-        res = run_evaluate(submission, dataset, split, preset, out, store,
-                           tuple(k for k, v in flags.items() if v))
+        res = run_evaluate(
+            submission, dataset, split, preset, out, store, tuple(k for k, v in flags.items() if v)
+        )
     except LT3DError as exc:
         raise _fail(exc) from None
     s = res.summary
@@ -211,7 +219,9 @@ def evaluate(
         h = s["hierarchy"]
         g = s["groups"]
         console.print(
-            "mAP_H  " + "  ".join(f"{k} {v['mean_ap']:.4f}" for k, v in h.items())
-            + "   groups LCA0  " + "  ".join(f"{k} {g[k]['LCA0']:.4f}" for k in g)
+            "mAP_H  "
+            + "  ".join(f"{k} {v['mean_ap']:.4f}" for k, v in h.items())
+            + "   groups LCA0  "
+            + "  ".join(f"{k} {g[k]['LCA0']:.4f}" for k in g)
         )
     console.print(f"written to {out}")

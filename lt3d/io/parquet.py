@@ -140,16 +140,7 @@ class _BatchWriter:
             self._writer = None
 
 
-def read_table(
-    path: str | Path, name: str, *, columns: list[str] | None = None, filters: object = None
-) -> pa.Table:
-    """Read a Parquet file written by :func:`write_table`, checking its schema and version.
-
-    Raises:
-        SchemaError: the file is not a table ``name`` of the current schema version.
-        FileNotFoundError: no such file.
-    """
-    path = Path(path)
+def _check_file(path: Path, name: str) -> None:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such table file")
     meta = pq.read_schema(path).metadata or {}
@@ -162,6 +153,32 @@ def read_table(
             f"{path}: table {name!r} expected schema version {SCHEMA_VERSION}, got {version!r}; "
             "re-ingest or re-run the stage that wrote it"
         )
+
+
+def iter_table(
+    path: str | Path, name: str, *, columns: list[str], batch_size: int = 256 * 1024
+) -> Iterator[pa.RecordBatch]:
+    """Stream a table written by :func:`write_table` in record batches of ``columns``.
+
+    Raises:
+        SchemaError: the file is not a table ``name`` of the current schema version.
+    """
+    path = Path(path)
+    _check_file(path, name)
+    yield from pq.ParquetFile(path).iter_batches(batch_size=batch_size, columns=columns)
+
+
+def read_table(
+    path: str | Path, name: str, *, columns: list[str] | None = None, filters: object = None
+) -> pa.Table:
+    """Read a Parquet file written by :func:`write_table`, checking its schema and version.
+
+    Raises:
+        SchemaError: the file is not a table ``name`` of the current schema version.
+        FileNotFoundError: no such file.
+    """
+    path = Path(path)
+    _check_file(path, name)
     table = pq.read_table(path, columns=columns, filters=filters)
     if columns is None:
         return conform(table, name, origin=str(path))

@@ -195,6 +195,7 @@ DETECTIONS_3D = _schema(
     "detections_3d",
     [
         _f("sample_token", _STR),
+        _f("scene_token", _STR, doc="scene of the sample (the cache's partition key)"),
         _f("detection_index", _I32, doc="position of the box in its sample's list"),
         _f("class_name", _STR, doc="a class of the dataset's taxonomy"),
         _f("score", _F64),
@@ -211,6 +212,8 @@ DETECTIONS_2D = _schema(
     "detections_2d",
     [
         _f("sample_token", _STR),
+        _f("scene_token", _STR, doc="scene of the sample (the cache's partition key)"),
+        _f("sample_data_token", _STR, doc="the image: key-frame camera sample_data record"),
         _f("channel", _STR, doc="camera channel, e.g. CAM_FRONT"),
         _f("detection_index", _I32, doc="position of the box in its image's list"),
         _f("class_name", _STR, doc="a class of the dataset's taxonomy"),

@@ -54,7 +54,8 @@ def _norm2_array(x: NDArrayF64, y: NDArrayF64, mode: int) -> NDArrayF64:  # prag
 def norm2_array(x: NDArrayF64, y: NDArrayF64) -> NDArrayF64:
     """Element-wise norm of (x, y) with the reference's arithmetic (NaN propagates)."""
     return _norm2_array(
-        np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(y, dtype=np.float64),
+        np.ascontiguousarray(x, dtype=np.float64),
+        np.ascontiguousarray(y, dtype=np.float64),
         NORM_MODE,
     )
 

@@ -34,8 +34,9 @@ def confusion(res: EvalResult, dist_th: float = 2.0) -> pa.Table:
     gt_start = np.searchsorted(gt.sample, np.arange(n_samples), side="left").astype(np.int64)
     gt_end = np.searchsorted(gt.sample, np.arange(n_samples), side="right").astype(np.int64)
     parent = np.array([str(tax.parent(c)) for c in names], dtype=object)
-    rows: dict[str, list[object]] = {k: [] for k in ("superclass", "gt_class", "pred_class",
-                                                     "count", "fraction")}
+    rows: dict[str, list[object]] = {
+        k: [] for k in ("superclass", "gt_class", "pred_class", "count", "fraction")
+    }
     for sup in tax.superclasses:
         members = [i for i, c in enumerate(names) if parent[i] == sup]
         counts = np.zeros((len(names), len(names)), dtype=np.int64)
@@ -43,9 +44,16 @@ def confusion(res: EvalResult, dist_th: float = 2.0) -> pa.Table:
             p_rows = np.nonzero(np.isin(pred.cls, members))[0]
             p_rows = p_rows[processing_order(pred.score[p_rows])]
             in_group = np.isin(gt.cls, members)
-            status, match, _ = greedy_match(pred.sample[p_rows], pred.xyz[p_rows, :2],
-                                            gt.xyz[:, :2], in_group, None, gt_start, gt_end,
-                                            dist_th)
+            status, match, _ = greedy_match(
+                pred.sample[p_rows],
+                pred.xyz[p_rows, :2],
+                gt.xyz[:, :2],
+                in_group,
+                None,
+                gt_start,
+                gt_end,
+                dist_th,
+            )
             hit = status == TP
             np.add.at(counts, (gt.cls[match[hit]], pred.cls[p_rows[hit]]), 1)
         for g in members:
@@ -59,23 +67,29 @@ def confusion(res: EvalResult, dist_th: float = 2.0) -> pa.Table:
     return pa.table(rows)
 
 
-def ap_by_distance(res: EvalResult, split: SplitGT,
-                   bins: tuple[tuple[float, float], ...] = DISTANCE_BINS_M) -> pa.Table:
+def ap_by_distance(
+    res: EvalResult, split: SplitGT, bins: tuple[tuple[float, float], ...] = DISTANCE_BINS_M
+) -> pa.Table:
     """Per-class mean AP over the thresholds (LCA 0) in each ego-distance bin ``[lo, hi)``.
 
     GT and predictions are both restricted to the bin. Rows (bin_lo_m, bin_hi_m, class_name,
     num_gt, ap).
     """
-    rows: dict[str, list[object]] = {k: [] for k in ("bin_lo_m", "bin_hi_m", "class_name",
-                                                     "num_gt", "ap")}
+    rows: dict[str, list[object]] = {
+        k: [] for k in ("bin_lo_m", "bin_hi_m", "class_name", "num_gt", "ap")
+    }
     names = res.preset.class_names
     for lo, hi in bins:
         p_in = (res.pred.ego_dist >= lo) & (res.pred.ego_dist < hi)
         g_in = (split.gt.ego_dist >= lo) & (split.gt.ego_dist < hi)
-        sub_split = SplitGT(split.sample_tokens, split.ego_xyz, split.gt.subset(g_in),
-                            [t for t, k in zip(split.gt_tokens, g_in, strict=True) if k],
-                            [v for v, k in zip(split.gt_visibility, g_in, strict=True) if k],
-                            split.racks)
+        sub_split = SplitGT(
+            split.sample_tokens,
+            split.ego_xyz,
+            split.gt.subset(g_in),
+            [t for t, k in zip(split.gt_tokens, g_in, strict=True) if k],
+            [v for v, k in zip(split.gt_visibility, g_in, strict=True) if k],
+            split.racks,
+        )
         r = evaluate_boxes(res.pred.subset(p_in), sub_split, res.preset)
         kept_gt = r.gt.subset(r.gt_keep)
         for i, c in enumerate(names):
@@ -92,8 +106,9 @@ def recall_by_visibility(eval_gt: pa.Table, dist_sfx: str = "2_0m") -> pa.Table:
     vis = np.array(eval_gt.column("visibility_level").to_pylist(), dtype=object)
     cls = np.array(eval_gt.column("class_name").to_pylist(), dtype=object)
     matched = eval_gt.column(f"matched_{dist_sfx}").to_numpy(zero_copy_only=False)
-    rows: dict[str, list[object]] = {k: [] for k in ("visibility_level", "class_name", "num_gt",
-                                                     "num_matched", "recall")}
+    rows: dict[str, list[object]] = {
+        k: [] for k in ("visibility_level", "class_name", "num_gt", "num_matched", "recall")
+    }
     for level in VISIBILITY_LEVELS:
         for c in ["(all)", *sorted(set(cls.tolist()))]:
             m = (vis == level) & ((cls == c) if c != "(all)" else True)
@@ -112,8 +127,9 @@ def recall_by_superclass(res: EvalResult, eval_gt: pa.Table, dist_sfx: str = "2_
     cls = eval_gt.column("class_name").to_pylist()
     matched = eval_gt.column(f"matched_{dist_sfx}").to_numpy(zero_copy_only=False)
     sup = np.array([str(tax.parent(c)) for c in cls], dtype=object)
-    rows: dict[str, list[object]] = {k: [] for k in ("superclass", "num_gt", "num_matched",
-                                                     "recall")}
+    rows: dict[str, list[object]] = {
+        k: [] for k in ("superclass", "num_gt", "num_matched", "recall")
+    }
     for s in tax.superclasses:
         m = sup == s
         n, k = int(m.sum()), int(matched[m].sum())

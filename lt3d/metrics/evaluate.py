@@ -48,7 +48,10 @@ def filter_boxes(boxes: EvalBoxes, racks: EvalBoxes, preset: EvalPreset) -> NDAr
         counts = hi - lo
         if counts.sum():
             bike_rep = np.repeat(bikes, counts)
-            rack_idx = order[np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])]
+            # Concatenated ranges lo[i]..hi[i], vectorised.
+            ends = np.cumsum(counts)
+            within = np.arange(int(ends[-1])) - np.repeat(ends - counts, counts)
+            rack_idx = order[np.repeat(lo, counts) + within]
             inside = points_in_boxes(
                 boxes.xyz[bike_rep], racks.xyz[rack_idx], racks.wlh[rack_idx], racks.quat[rack_idx]
             )
@@ -128,6 +131,9 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
     for c_idx, c in enumerate(names):
         rows = np.nonzero(pred.cls == c_idx)[0]
         rows = rows[processing_order(pred.score[rows])]
+        rows_sample = pred.sample[rows]
+        rows_xy = pred.xyz[rows, :2]
+        rows_score = pred.score[rows]
         fine = gt.cls == c_idx
         npos = int(fine.sum())
         period = tax.info[c].yaw_period_rad
@@ -140,8 +146,8 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
                 lca_mask = ~fine
             for d in preset.dist_ths:
                 status, match, dist = greedy_match(
-                    pred.sample[rows],
-                    pred.xyz[rows, :2],
+                    rows_sample,
+                    rows_xy,
                     gt_xy,
                     fine,
                     lca_mask,
@@ -158,7 +164,7 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
                     errs = tp_errors(pred, gt, tp_p, match[is_tp], dist[is_tp], period)
                     md = metric_data(
                         is_tp[keep].astype(float),
-                        pred.score[rows][keep],
+                        rows_score[keep],
                         npos,
                         errs,
                         pred.score[tp_p],

@@ -90,8 +90,17 @@ def _scan(
                     if c == 32:
                         i += 1
                         continue
-                    if (c == 34 or c == 123 or c == 125 or c == 91 or c == 93 or c == 78
-                            or c == 10 or c == 13 or c == 9):
+                    if (
+                        c == 34
+                        or c == 123
+                        or c == 125
+                        or c == 91
+                        or c == 93
+                        or c == 78
+                        or c == 10
+                        or c == 13
+                        or c == 9
+                    ):
                         break
                     out[out_len] = c
                     out_len += 1
@@ -224,6 +233,260 @@ def _scan(
     return i, out_len
 
 
+# CSV columns the compact box lines are transcoded to (see :func:`_to_csv`).
+CSV_COLUMNS = (
+    "sample",
+    "tx",
+    "ty",
+    "tz",
+    "w",
+    "l",
+    "h",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "vx",
+    "vy",
+    "score",
+    "detection_name",
+    "attribute_name",
+)
+_FIELD_NAMES = (
+    "translation",
+    "size",
+    "rotation",
+    "velocity",
+    "detection_score",
+    "detection_name",
+    "attribute_name",
+)
+_FIELD_LEN = np.array([3, 3, 4, 2, 1, 0, 0], dtype=np.int64)
+_FIELD_SLOT = np.array([0, 3, 6, 10, 12, 13, 14], dtype=np.int64)
+_NAMES_BLOB = np.frombuffer("".join(_FIELD_NAMES).encode(), dtype=np.uint8).copy()
+_NAMES_OFF = np.cumsum([0, *[len(n) for n in _FIELD_NAMES]]).astype(np.int64)
+
+
+@njit(cache=True, nogil=True)
+def _is_num(c: int) -> bool:  # pragma: no cover - compiled
+    return (48 <= c <= 57) or c == 45 or c == 43 or c == 46 or c == 101 or c == 69
+
+
+@njit(cache=True, nogil=True)
+def _skip_value(b: np.ndarray, pos: int, n: int) -> int:  # pragma: no cover - compiled
+    """Index after the JSON value starting at ``pos`` (compact input, no whitespace)."""
+    depth = 0
+    instr = False
+    esc = False
+    while pos < n:
+        c = b[pos]
+        if instr:
+            if esc:
+                esc = False
+            elif c == 92:
+                esc = True
+            elif c == 34:
+                instr = False
+                if depth == 0:
+                    return pos + 1
+        elif c == 34:
+            instr = True
+        elif c == 91 or c == 123:
+            depth += 1
+        elif c == 93 or c == 125:
+            if depth == 0:
+                return pos
+            depth -= 1
+            if depth == 0:
+                return pos + 1
+        elif c == 44 and depth == 0:
+            return pos
+        pos += 1
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _to_csv(
+    b: np.ndarray,
+    n: int,
+    box_key: np.ndarray,
+    out: np.ndarray,
+    names_blob: np.ndarray,
+    names_off: np.ndarray,
+    field_len: np.ndarray,
+    field_slot: np.ndarray,
+) -> tuple[int, int]:
+    """Compact box lines -> CSV rows (``CSV_COLUMNS``). Returns (bytes written, error code)."""
+    pos = 0
+    o = 0
+    box = 0
+    starts = np.empty(15, dtype=np.int64)
+    ends = np.empty(15, dtype=np.int64)
+    counts = np.empty(7, dtype=np.int64)
+    while pos < n:
+        if b[pos] != 123:
+            return o, 10
+        pos += 1
+        for k in range(15):
+            starts[k] = -1
+        for k in range(7):
+            counts[k] = 0
+        while True:
+            if pos >= n:
+                return o, 11
+            c = b[pos]
+            if c == 125:
+                pos += 1
+                break
+            if c == 44:
+                pos += 1
+                continue
+            if c != 34:
+                return o, 12
+            ks = pos + 1
+            ke = ks
+            bs = False
+            while ke < n and b[ke] != 34:
+                if b[ke] == 92:
+                    bs = True
+                    ke += 1
+                ke += 1
+            pos = ke + 1
+            if pos >= n or b[pos] != 58:
+                return o, 13
+            pos += 1
+            fid = 7
+            if not bs:
+                klen = ke - ks
+                for f in range(7):
+                    if names_off[f + 1] - names_off[f] == klen:
+                        same = True
+                        for j in range(klen):
+                            if b[ks + j] != names_blob[names_off[f] + j]:
+                                same = False
+                                break
+                        if same:
+                            fid = f
+                            break
+            if fid <= 3:
+                if b[pos] != 91:
+                    return o, 14
+                pos += 1
+                cnt = 0
+                while True:
+                    c = b[pos]
+                    if c == 93:
+                        pos += 1
+                        break
+                    if c == 44:
+                        pos += 1
+                        continue
+                    ts = pos
+                    while pos < n and b[pos] != 44 and b[pos] != 93:
+                        c = b[pos]
+                        if not _is_num(c) and not (
+                            pos - ts < 4 and (c == 110 or c == 117 or c == 108)
+                        ):
+                            return o, 15
+                        pos += 1
+                    if cnt < field_len[fid]:
+                        starts[field_slot[fid] + cnt] = ts
+                        ends[field_slot[fid] + cnt] = pos
+                    cnt += 1
+                if cnt != field_len[fid]:
+                    return o, 16
+                counts[fid] = cnt
+            elif fid == 4:
+                ts = pos
+                while pos < n and b[pos] != 44 and b[pos] != 125:
+                    if not _is_num(b[pos]):
+                        return o, 17  # a string, null or other: the exact reader decides
+                    pos += 1
+                starts[12] = ts
+                ends[12] = pos
+                counts[4] = 1
+            elif fid == 5 or fid == 6:
+                if b[pos] != 34:
+                    return o, 18
+                ts = pos + 1
+                pos = ts
+                while pos < n and b[pos] != 34:
+                    if b[pos] == 92 or b[pos] == 44:
+                        return o, 19
+                    pos += 1
+                starts[field_slot[fid]] = ts
+                ends[field_slot[fid]] = pos
+                pos += 1
+                counts[fid] = 1
+            else:
+                pos = _skip_value(b, pos, n)
+                if pos < 0:
+                    return o, 20
+        if pos < n and b[pos] == 10:
+            pos += 1
+        for f in range(6):
+            if counts[f] == 0:
+                return o, 21  # a field is missing: the exact reader decides
+        # sample index
+        v = box_key[box]
+        if v == 0:
+            out[o] = 48
+            o += 1
+        else:
+            digits = 0
+            t = v
+            while t > 0:
+                digits += 1
+                t //= 10
+            for j in range(digits - 1, -1, -1):
+                out[o + j] = 48 + v % 10
+                v //= 10
+            o += digits
+        for k in range(15):
+            out[o] = 44
+            o += 1
+            if starts[k] >= 0:
+                if not (k < 12 and b[starts[k]] == 110):  # null -> empty (NaN)
+                    for j in range(starts[k], ends[k]):
+                        out[o] = b[j]
+                        o += 1
+        out[o] = 10
+        o += 1
+        box += 1
+    return o, 0
+
+
+def _transcode_and_parse(lines: np.ndarray, box_key: np.ndarray) -> pa.Table:
+    csv = np.empty(lines.shape[0] + box_key.shape[0] * 24 + 64, dtype=np.uint8)
+    n_csv, err = _to_csv(
+        lines, lines.shape[0], box_key, csv, _NAMES_BLOB, _NAMES_OFF, _FIELD_LEN, _FIELD_SLOT
+    )
+    if err:
+        raise FastPathError(f"box layout the fast path does not take (code {err})")
+    return _parse_csv(csv[:n_csv].tobytes())
+
+
+def _parse_csv(data: bytes) -> pa.Table:
+    import pyarrow.csv as pc_csv
+
+    types = {c: pa.float64() for c in CSV_COLUMNS[1:14]}
+    names = pa.dictionary(pa.int32(), pa.string())
+    types.update({"sample": pa.int64(), "detection_name": names, "attribute_name": names})
+    try:
+        return pc_csv.read_csv(
+            io.BytesIO(data),
+            read_options=pc_csv.ReadOptions(column_names=list(CSV_COLUMNS), block_size=1 << 22),
+            parse_options=pc_csv.ParseOptions(
+                quote_char=False, escape_char=False, double_quote=False
+            ),
+            convert_options=pc_csv.ConvertOptions(
+                column_types=types, null_values=[""], strings_can_be_null=False
+            ),
+        )
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+        raise FastPathError(str(exc)) from None
+
+
 def _parse_ndjson(data: bytes) -> pa.Table:
     try:
         t = pj.read_json(
@@ -247,7 +510,7 @@ class RawSubmission:
         has_results: whether a ``results`` mapping was found.
         sample_keys: the ``results`` keys, in file order.
         box_sample: (N,) index into ``sample_keys`` of each box.
-        boxes: the box columns (:data:`BOX_SCHEMA`), one row per box.
+        boxes: the box columns (:data:`CSV_COLUMNS`), one row per box.
     """
 
     meta: Any
@@ -285,13 +548,23 @@ def read_submission_columns(path: str | Path) -> RawSubmission:
     pool = ThreadPoolExecutor(max_workers=1)
 
     def flush() -> None:
-        # Hand the NDJSON buffer to the parser thread; the scan goes on meanwhile.
+        # Hand the compact box lines to the worker (CSV transcoding and Arrow parsing); the
+        # scan goes on meanwhile. At most two buffers wait, which bounds the memory.
         nonlocal out_len
         nb = int(st[_NBOX])
         if out_len == 0 and nb == 0:
             return
-        data = out[:out_len].tobytes()
-        pending.append((pool.submit(_parse_ndjson, data), box_key[:nb].copy(), nb))
+        while len(pending) - len(tables) >= 2:
+            fut, _, _ = pending[len(tables)]
+            tables.append(fut.result())
+        keys_of_boxes = box_key[:nb].copy()
+        pending.append(
+            (
+                pool.submit(_transcode_and_parse, out[:out_len].copy(), keys_of_boxes),
+                keys_of_boxes,
+                nb,
+            )
+        )
         st[_NBOX] = 0
         out_len = 0
 
@@ -323,11 +596,12 @@ def read_submission_columns(path: str | Path) -> RawSubmission:
             base += n
     flush()
     try:
-        for fut, keys_of_boxes, nb in pending:
-            t = fut.result()
+        for i, (fut, keys_of_boxes, nb) in enumerate(pending):
+            t = tables[i] if i < len(tables) else fut.result()
             if t.num_rows != nb:
                 raise FastPathError(f"expected {nb} boxes, parsed {t.num_rows}")
-            tables.append(t)
+            if i >= len(tables):
+                tables.append(t)
             sample_parts.append(keys_of_boxes)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
@@ -352,10 +626,18 @@ def read_submission_columns(path: str | Path) -> RawSubmission:
                 meta = json.loads(f.read(int(st[_META1] - st[_META0])))
             except json.JSONDecodeError as exc:
                 raise FastPathError(f"meta: {exc}") from None
-    boxes = pa.concat_tables(tables) if tables else BOX_SCHEMA.empty_table()
+    boxes = pa.concat_tables(tables) if tables else _empty_csv_table()
     box_sample = np.concatenate(sample_parts) if sample_parts else np.zeros(0, dtype=np.int64)
     has_results = nkeys > 0 or _has_empty_results(path)
     return RawSubmission(meta, has_results, sample_keys, box_sample.astype(np.int64), boxes)
+
+
+def _empty_csv_table() -> pa.Table:
+    fields = [pa.field("sample", pa.int64())]
+    fields += [pa.field(c, pa.float64()) for c in CSV_COLUMNS[1:14]]
+    names = pa.dictionary(pa.int32(), pa.string())
+    fields += [pa.field("detection_name", names), pa.field("attribute_name", names)]
+    return pa.schema(fields).empty_table()
 
 
 def _has_empty_results(path: Path) -> bool:

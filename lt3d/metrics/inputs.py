@@ -19,11 +19,12 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from lt3d.errors import InputError
+from lt3d.io.parquet import iter_table
 from lt3d.io.store import Dataset
 from lt3d.metrics.boxes import EvalBoxes, ego_distance
 from lt3d.metrics.fastjson import FastPathError, RawSubmission, read_submission_columns
 from lt3d.metrics.presets import EvalPreset
-from lt3d.typing import NDArrayF64
+from lt3d.typing import NDArrayF64, NDArrayI64
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,40 @@ def _empty_boxes() -> EvalBoxes:
     )
 
 
+_GT_COLUMNS = [
+    "annotation_token",
+    "sample_token",
+    "table_index",
+    "raw_category",
+    "class_nuscenes_lt3d",
+    "class_nuscenes_detection",
+    "tx_m",
+    "ty_m",
+    "tz_m",
+    "length_m",
+    "width_m",
+    "height_m",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "vx_m_per_s",
+    "vy_m_per_s",
+    "num_lidar_pts",
+    "num_radar_pts",
+    "visibility_level",
+    "attribute_name",
+    "attribute_names",
+]
+
+
+def _gt_schema(dataset: Dataset) -> pa.Schema:
+    from lt3d.io.schemas import schema_of
+
+    s = schema_of("annotations")
+    return pa.schema([s.field(c) for c in _GT_COLUMNS]).append(pa.field("_sample", pa.int32()))
+
+
 def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
     """GT of a split as the devkit's ``load_gt`` builds it.
 
@@ -103,9 +138,16 @@ def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
             field="lidar_token",
         )
     class_col = f"class_{preset.taxonomy.replace('-', '_')}"
-    ann = dataset.read("annotations")
-    pos = pc.index_in(ann.column("sample_token"), value_set=samples.column("sample_token"))
-    ann = ann.append_column("_sample", pos).filter(pc.is_valid(pos))
+    # Stream the annotations, keeping only the split's rows and the columns the evaluator uses.
+    split_tokens = samples.column("sample_token")
+    parts = []
+    for batch in iter_table(dataset.table_path("annotations"), "annotations", columns=_GT_COLUMNS):
+        pos = pc.index_in(batch.column("sample_token"), value_set=split_tokens)
+        keep = pc.is_valid(pos)
+        parts.append(batch.append_column("_sample", pos).filter(keep))
+    ann = pa.Table.from_batches(parts) if parts else None
+    if ann is None or ann.num_rows == 0:
+        ann = pa.Table.from_batches([], schema=_gt_schema(dataset))
     racks = ann.filter(pc.equal(ann.column("raw_category"), preset.bike_rack_category))
     gt = ann.filter(pc.is_valid(ann.column(class_col)))
     # Sample order, then table order (the annotations table is in table order).
@@ -201,8 +243,9 @@ def _score(box: dict[str, Any], where: str, path: str) -> float:
     try:
         return float(v)
     except (TypeError, ValueError):
-        raise InputError(f"expected a number, got {v!r:.40}", file=path, record=where,
-                         field="detection_score") from None
+        raise InputError(
+            f"expected a number, got {v!r:.40}", file=path, record=where, field="detection_score"
+        ) from None
 
 
 def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Submission:
@@ -250,6 +293,32 @@ def _check_samples(keys: list[str], split: SplitGT, path: str) -> dict[str, int]
     return index
 
 
+def _codes(
+    col: pa.ChunkedArray, vocab: tuple[str, ...], empty: int | None
+) -> tuple[NDArrayI64, tuple[int, str] | None]:
+    """Codes of a dictionary-encoded string column in ``vocab`` (``empty``: the code of '').
+
+    Returns the codes and, for the first value not in the vocabulary, (row, value).
+    """
+    lookup = {v: i for i, v in enumerate(vocab)}
+    if empty is not None:
+        lookup[""] = empty
+    parts = []
+    offset = 0
+    for chunk in col.chunks:
+        words = chunk.dictionary.to_pylist()
+        table = np.array([lookup.get(w, -2) for w in words] + [-2], dtype=np.int64)
+        idx = chunk.indices.fill_null(len(words)).to_numpy(zero_copy_only=False)
+        codes = table[idx]
+        bad = np.nonzero(codes == -2)[0]
+        if len(bad):
+            i = int(bad[0])
+            return codes, (offset + i, str(chunk[i].as_py()))
+        parts.append(codes)
+        offset += len(chunk)
+    return (np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)), None
+
+
 def _from_columns(raw: RawSubmission, split: SplitGT, preset: EvalPreset, path: str) -> Submission:
     index = _check_samples(raw.sample_keys, split, path)
     keys = raw.sample_keys
@@ -271,46 +340,36 @@ def _from_columns(raw: RawSubmission, split: SplitGT, preset: EvalPreset, path: 
         return f"{keys[int(raw.box_sample[i])]}[{int(iis[i])}]"
 
     t = raw.boxes
-    arrays: dict[str, NDArrayF64] = {}
-    for field, length in (("translation", 3), ("size", 3), ("rotation", 4), ("velocity", 2)):
-        col = t.column(field).combine_chunks()
-        lens = pc.list_value_length(col).fill_null(-1).to_numpy(zero_copy_only=False)
-        bad = np.nonzero(lens != length)[0]
-        if len(bad):
-            raise InputError(
-                f"expected {length} numbers, got {col[int(bad[0])].as_py()!r:.60}",
-                file=path,
-                record=where(int(bad[0])),
-                field=field,
-            )
-        flat = pc.list_flatten(col).to_numpy(zero_copy_only=False).astype(np.float64)
-        arrays[field] = flat.reshape(n, length)
-    names = t.column("detection_name").combine_chunks()
-    cls = pc.index_in(names, value_set=pa.array(list(preset.class_names)))
-    bad = np.nonzero(~cls.is_valid().to_numpy(zero_copy_only=False))[0]
-    if len(bad):
+
+    def cols(*names: str) -> NDArrayF64:
+        return np.column_stack(
+            [np.asarray(t.column(c).to_numpy(), dtype=np.float64) for c in names]
+        ).reshape(n, len(names))
+
+    arrays = {
+        "translation": cols("tx", "ty", "tz"),
+        "size": cols("w", "l", "h"),
+        "rotation": cols("qw", "qx", "qy", "qz"),
+        "velocity": cols("vx", "vy"),
+    }
+    cls, bad_name = _codes(t.column("detection_name"), preset.class_names, empty=None)
+    if bad_name is not None:
         raise InputError(
-            f"unknown detection_name {names[int(bad[0])].as_py()!r}; expected one "
-            f"of {list(preset.class_names)}",
+            f"unknown detection_name {bad_name[1]!r}; expected one of {list(preset.class_names)}",
             file=path,
-            record=where(int(bad[0])),
+            record=where(bad_name[0]),
             field="detection_name",
         )
-    attr_names = t.column("attribute_name").combine_chunks().fill_null("")
-    attr = pc.index_in(attr_names, value_set=pa.array(list(preset.attributes)))
-    bad = np.nonzero(
-        ~attr.is_valid().to_numpy(zero_copy_only=False)
-        & pc.not_equal(attr_names, "").to_numpy(zero_copy_only=False)
-    )[0]
-    if len(bad):
+    attr, bad_attr = _codes(t.column("attribute_name"), preset.attributes, empty=-1)
+    if bad_attr is not None:
         raise InputError(
-            f"unknown attribute_name {attr_names[int(bad[0])].as_py()!r}; "
-            f"expected '' or one of {list(preset.attributes)}",
+            f"unknown attribute_name {bad_attr[1]!r}; expected '' or one of "
+            f"{list(preset.attributes)}",
             file=path,
-            record=where(int(bad[0])),
+            record=where(bad_attr[0]),
             field="attribute_name",
         )
-    score_col = t.column("detection_score")
+    score_col = t.column("score")
     if score_col.null_count:
         raise FastPathError("missing scores: the exact reader applies the devkit's default")
     score = score_col.to_numpy().astype(np.float64)
@@ -324,13 +383,13 @@ def _from_columns(raw: RawSubmission, split: SplitGT, preset: EvalPreset, path: 
         sample=sample,
         order=np.arange(n, dtype=np.int64),
         index_in_sample=iis,
-        cls=np.asarray(cls.to_numpy(zero_copy_only=False), dtype=np.int64),
+        cls=cls,
         score=score,
         xyz=xyz,
         wlh=arrays["size"],
         quat=arrays["rotation"],
         vel=arrays["velocity"],
-        attr=np.asarray(attr.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64),
+        attr=attr,
         num_pts=np.full(n, -1, dtype=np.int64),
         ego_dist=ego_distance(xyz, split.ego_xyz[sample]) if n else np.zeros(0),
     )

@@ -18,7 +18,7 @@ from lt3d.metrics import breakdowns as bd
 from lt3d.metrics.arith import norm2_array
 from lt3d.metrics.evaluate import EvalResult, tp_errors
 from lt3d.metrics.inputs import SplitGT
-from lt3d.metrics.matching import IGNORED, TP
+from lt3d.metrics.matching import TP
 
 _STATUS = np.array(["FP", "TP", "ignored"], dtype=object)
 
@@ -40,7 +40,6 @@ def eval_tables(res: EvalResult, split: SplitGT) -> tuple[pa.Table, pa.Table]:
     """``eval_detections`` and ``eval_gt`` of an evaluation."""
     preset = res.preset
     names = preset.class_names
-    keep_p = np.nonzero(res.pred_keep)[0]
     keep_g = np.nonzero(res.gt_keep)[0]
     pred = res.pred.subset(res.pred_keep)
     gt = res.gt.subset(res.gt_keep)
@@ -105,7 +104,6 @@ def eval_tables(res: EvalResult, split: SplitGT) -> tuple[pa.Table, pa.Table]:
         gtd[f"pred_row_{sfx}"] = pa.array(list(pred_row), pa.int64())
     for k, v in errors.items():
         det[k] = pa.array(v, mask=~has_err)
-    _ = (IGNORED, keep_p)
     return pa.table({k: _arr(v) for k, v in det.items()}), pa.table(
         {k: _arr(v) for k, v in gtd.items()}
     )

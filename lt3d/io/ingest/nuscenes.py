@@ -600,7 +600,7 @@ def _fingerprint(digests: Mapping[str, str]) -> str:
     return h.hexdigest()
 
 
-def _split_table(split_lists: SplitLists, primary: tuple[str, ...]) -> pa.Table:
+def _split_table(split_lists: SplitLists) -> pa.Table:
     names: list[str] = []
     split_names: list[str] = []
     for split, scenes in split_lists.splits.items():
@@ -636,7 +636,7 @@ def _build(
         warnings["fractional_timestamps_rounded"] = frac
 
     # Split membership, by scene name.
-    split_rows = _split_table(split_lists, primary)
+    split_rows = _split_table(split_lists)
     con.register("split_rows", split_rows)
     prim = pa.table({"split_name": list(primary), "prio": list(range(len(primary)))})
     con.register("primary_splits", prim)
@@ -731,6 +731,7 @@ def _build(
         # Resolved already (no dangling pointer), or pointing to sweeps that are not ingested.
         links = "nullif(sd.prev, '') prev, nullif(sd.next, '') next"
         joins = ""
+
     def write_sensor_tables() -> dict[str, int]:
         cur = con.cursor()
         rows: dict[str, int] = {}

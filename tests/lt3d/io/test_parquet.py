@@ -12,12 +12,18 @@ from lt3d.io.schemas import BOX_FIELDS, SCHEMA_VERSION, TABLES, schema_of
 
 
 def _det2d(n: int = 2) -> pa.Table:
-    return pa.table({
-        "sample_token": ["s"] * n, "channel": ["CAM_FRONT"] * n,
-        "detection_index": list(range(n)), "class_name": ["car"] * n, "score": [0.5] * n,
-        "x1_px": [1.0] * n, "y1_px": [2.0] * n, "x2_px": [3.0] * n, "y2_px": [4.0] * n,
-        "logit": [None] * n,
-    })
+    """A valid detections_2d table of n rows, built from the declared schema."""
+    cols = {}
+    for f in schema_of("detections_2d"):
+        if pa.types.is_string(f.type):
+            cols[f.name] = pa.array([f"{f.name}{i}" for i in range(n)], f.type)
+        elif pa.types.is_integer(f.type):
+            cols[f.name] = pa.array(range(n), f.type)
+        elif pa.types.is_floating(f.type):
+            cols[f.name] = pa.array([None if f.nullable else 0.5 + i for i in range(n)], f.type)
+        else:
+            raise AssertionError(f"no test value for {f}")
+    return pa.table(cols)
 
 
 def test_every_schema_is_versioned_and_named() -> None:
@@ -50,9 +56,11 @@ def test_write_is_deterministic(tmp_path: Path) -> None:
     [
         (lambda t: t.drop_columns(["score"]), r"missing \['score'\]"),
         (lambda t: t.append_column("extra", pa.array([1, 2])), r"extra \['extra'\]"),
-        (lambda t: t.set_column(0, "sample_token", pa.array([None, "s"], pa.string())),
+        (lambda t: t.set_column(t.column_names.index("sample_token"), "sample_token",
+                                pa.array([None, "s"], pa.string())),
          "'sample_token' expected no nulls"),
-        (lambda t: t.set_column(4, "score", pa.array(["a", "b"])), "'score' expected double"),
+        (lambda t: t.set_column(t.column_names.index("score"), "score", pa.array(["a", "b"])),
+         "'score' expected double"),
     ],
     ids=["missing-column", "extra-column", "null-in-required", "bad-type"],
 )
