@@ -24,6 +24,15 @@ app = typer.Typer(
 ingest_app = typer.Typer(help="Ingest a dataset into the store.", no_args_is_help=True)
 app.add_typer(ingest_app, name="ingest")
 
+
+def _mount_detections() -> None:
+    from lt3d.detections.cli import app as detections_app
+
+    app.add_typer(detections_app, name="detections", help="Detection tables in the cache.")
+
+
+_mount_detections()
+
 console = Console()
 err_console = Console(stderr=True)
 
@@ -225,3 +234,45 @@ def evaluate(
             + "  ".join(f"{k} {g[k]['LCA0']:.4f}" for k in g)
         )
     console.print(f"written to {out}")
+
+
+@app.command()
+def detect(
+    detector: Annotated[str, typer.Argument(help="Registered detector, e.g. sim-lidar.")],
+    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
+    split: Annotated[str, typer.Option(help="Split to run on.")],
+    store: StoreOpt = None,
+    seed: Annotated[int, typer.Option(help="Seed of the simulated detectors.")] = 0,
+    param: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a profile parameter: KEY=JSON.")
+    ] = None,
+) -> None:
+    """Run a detector over a split into the detection cache (scene by scene, resumable)."""
+    from rich.progress import Progress
+
+    from lt3d.detectors.registry import get_detector
+    from lt3d.detectors.run import run_detector
+    from lt3d.io.store import Store
+
+    overrides = {}
+    for item in param or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise _fail(LT3DError(f"--set: expected KEY=VALUE, got {item!r}"))
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    try:
+        reg = get_detector(detector)
+        ds = Store(store).open_dataset(dataset)
+        n = sum(1 for s in ds.read("scenes").column("splits").to_pylist() if split in s)
+        with Progress(console=err_console, transient=True) as progress:
+            task = progress.add_task(f"{detector} on {dataset}/{split}", total=n)
+            entry = run_detector(detector, dataset, split, store, seed=seed,
+                                 overrides=overrides,
+                                 on_scene=lambda _s: progress.advance(task))
+    except (LT3DError, ValueError) as exc:
+        raise _fail(exc) from None
+    label = " (SIMULATED)" if reg.simulated else ""
+    console.print(f"{detector}{label}: {entry.status}, key {entry.key}, {entry.rows} rows")

@@ -274,6 +274,69 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
     return _load_slow(path, split, preset)
 
 
+def boxes_from_detections(
+    table: pa.Table, split: SplitGT, preset: EvalPreset, taxonomy: str, origin: str
+) -> Submission:
+    """Predictions from a ``detections_3d`` table (e.g. a cache entry) instead of a JSON file.
+
+    Classes of ``taxonomy`` are translated to the preset's taxonomy through the raw categories
+    (:func:`lt3d.taxonomy.class_translation`); boxes of classes without a counterpart are
+    dropped. Samples of the split without detections are empty; a sample outside the split is an
+    error.
+    """
+    from lt3d.taxonomy import class_translation
+
+    names = table.column("class_name").to_pylist()
+    if taxonomy != preset.taxonomy:
+        tr = class_translation(taxonomy, preset.taxonomy)
+        names = [tr.get(c) for c in names]
+    index = {t: i for i, t in enumerate(split.sample_tokens)}
+    tokens = table.column("sample_token").to_pylist()
+    bad = [t for t in tokens if t not in index]
+    if bad:
+        raise InputError("sample is not in the evaluated split", file=origin, record=bad[0],
+                         field="sample_token")
+    keep = np.array([c is not None for c in names], dtype=bool)
+    classes = {c: i for i, c in enumerate(preset.class_names)}
+    cls = np.array([classes.get(c, -1) if c is not None else -1 for c in names], dtype=np.int64)
+    unknown = np.nonzero(keep & (cls < 0))[0]
+    if len(unknown):
+        raise InputError(f"unknown class {names[int(unknown[0])]!r}", file=origin,
+                         record=tokens[int(unknown[0])], field="class_name")
+    sample = np.array([index[t] for t in tokens], dtype=np.int64)
+    # The devkit's concatenation order: split sample order, then list order.
+    order = np.lexsort((table.column("detection_index").to_numpy(), sample))
+    order = order[keep[order]]
+
+    def col(*c: str) -> NDArrayF64:
+        stacked = np.column_stack(
+            [np.asarray(table.column(x).to_numpy(), dtype=np.float64) for x in c]
+        )
+        return np.asarray(stacked.reshape(table.num_rows, len(c))[order], dtype=np.float64)
+
+    s = sample[order]
+    n = len(order)
+    first = np.searchsorted(s, s, side="left")
+    xyz = col("tx_m", "ty_m", "tz_m")
+    boxes = EvalBoxes(
+        sample=s, order=np.arange(n, dtype=np.int64),
+        index_in_sample=np.arange(n, dtype=np.int64) - first, cls=cls[order],
+        score=col("score")[:, 0], xyz=xyz, wlh=col("width_m", "length_m", "height_m"),
+        quat=col("qw", "qx", "qy", "qz"), vel=col("vx_m_per_s", "vy_m_per_s"),
+        attr=np.full(n, -1, dtype=np.int64), num_pts=np.full(n, -1, dtype=np.int64),
+        ego_dist=ego_distance(xyz, split.ego_xyz[s]) if n else np.zeros(0),
+    )
+    _check_values(boxes, split, origin)
+    per = np.bincount(s, minlength=len(split.sample_tokens)) if n else np.zeros(1)
+    if per.max(initial=0) > preset.max_boxes_per_sample:
+        i = int(np.argmax(per))
+        raise InputError(f"expected at most {preset.max_boxes_per_sample} boxes per sample, "
+                         f"got {int(per[i])}", file=origin, record=split.sample_tokens[i],
+                         field="sample_token")
+    return Submission(meta={"source": origin}, boxes=boxes,
+                      sample_order=list(range(len(split.sample_tokens))))
+
+
 def _check_samples(keys: list[str], split: SplitGT, path: str) -> dict[str, int]:
     index = {t: i for i, t in enumerate(split.sample_tokens)}
     for token in keys:

@@ -5,9 +5,10 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from lt3d.errors import InputError
 from lt3d.io.store import Store
 from lt3d.metrics.evaluate import EvalResult, evaluate_boxes
-from lt3d.metrics.inputs import load_split_gt, load_submission
+from lt3d.metrics.inputs import boxes_from_detections, load_split_gt, load_submission
 from lt3d.metrics.outputs import write_evaluation
 from lt3d.metrics.presets import load_preset
 
@@ -21,7 +22,7 @@ def run_evaluate(
     store: Store | str | Path | None = None,
     breakdowns: tuple[str, ...] = (),
 ) -> EvalResult:
-    """Evaluate a nuScenes submission JSON; write the outputs to ``out_dir`` if given.
+    """Evaluate a submission JSON (or a cached detections key); write outputs to ``out_dir``.
 
     ``eval_time`` in the summary is the wall time from reading the submission to the metrics
     (the GT comes from the ingested store, so it is not re-parsed).
@@ -31,7 +32,18 @@ def run_evaluate(
     p = load_preset(preset)
     t0 = time.perf_counter()
     gt = load_split_gt(ds, split, p)
-    sub = load_submission(submission, gt, p)
+    from lt3d.detections.cache import DetectionCache
+
+    cache = DetectionCache(store)
+    if Path(submission).is_file() or not cache.has(str(submission)):
+        sub = load_submission(submission, gt, p)
+    else:  # a cached detections entry
+        entry = cache.get(str(submission))
+        if entry.table != "detections_3d":
+            raise InputError(f"expected 3D detections, got {entry.table}",
+                             record=str(submission), field="key")
+        sub = boxes_from_detections(cache.open(str(submission)), gt, p, entry.taxonomy,
+                                    f"detections cache entry {entry.key}")
     res = evaluate_boxes(sub.boxes, gt, p)
     res.summary["eval_time"] = time.perf_counter() - t0
     res.summary["meta"] = sub.meta

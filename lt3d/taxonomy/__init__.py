@@ -322,3 +322,18 @@ def validate(tax: Taxonomy) -> list[str]:
     if tax.group_method == "fixed-lists" and set(tax.groups) != set(tax.classes):
         problems.append(f"classes without a group: {sorted(set(tax.classes) - set(tax.groups))}")
     return problems
+
+
+def class_translation(src: str, dst: str) -> dict[str, str | None]:
+    """Map the classes of taxonomy ``src`` to ``dst`` through their raw categories.
+
+    A class maps to the ``dst`` class shared by all of its raw categories, or to ``None`` when
+    they have none or several (e.g. nuscenes-lt3d ``adult`` -> nuscenes-detection ``pedestrian``,
+    ``emergency_vehicle`` -> ``None``).
+    """
+    a, b = load_taxonomy(src), load_taxonomy(dst)
+    out: dict[str, str | None] = {}
+    for cls in a.classes:
+        targets = {b.mapping.get(raw) for raw, c in a.mapping.items() if c == cls}
+        out[cls] = targets.pop() if len(targets) == 1 else None
+    return out

@@ -1,0 +1,568 @@
+"""The detection cache: every detector run or import, stored once under a content key.
+
+Key. ``<detector name>-<16 hex>``, the hex being the start of the SHA-256 of the canonical JSON
+(sorted keys, no spaces, no NaN) of the key inputs: the detector's name, version, config,
+weights digest (SHA-256 of the weights file, or ``"none"``), taxonomy, output kind (3d / 2d) and
+modality; the dataset's fingerprint; the split; the schema version. Change any of them and the
+key changes (the old entry stays until removed).
+
+Layout, under ``<store>/detections/``::
+
+    <key>/_manifest.json                    inputs, config hash, row counts per scene, schema
+                                            version, creation time, status (written last)
+    <key>/scene=<scene_token>/part.parquet  the scene's detections (possibly no rows)
+    <key>.partial/...                       the staging area of a run not yet committed
+
+Commit. A run writes each scene's file atomically into ``<key>.partial/`` as soon as the scene is
+computed, writes the manifest there last, then renames the folder to ``<key>``: an entry is
+visible complete or not at all. A run that dies keeps its finished scenes in the staging area;
+the next run with the same key reuses them and computes only the missing scenes (status
+``resumed (k of n scenes reused)``). A run whose key is committed computes nothing (``cached``).
+Concurrent runs of one key are not coordinated (both compute), but a committed entry is never
+replaced: the later run finds it and returns it.
+
+Rows of each scene are in canonical order (sample-table order, then channel for 2D, then
+``detection_index``), so the same detections give the same bytes whatever order the detector
+returned them in.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import shutil
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+import lt3d
+from lt3d.detections.formats import canonical_order
+from lt3d.detections.lookup import (
+    camera_images,
+    check_taxonomy,
+    dataset_samples,
+    image_key,
+    split_scenes,
+)
+from lt3d.detections.tables import Detections2D, Detections3D
+from lt3d.errors import InputError, LT3DError, SchemaError, UnknownName
+from lt3d.io.parquet import read_table, write_table
+from lt3d.io.schemas import SCHEMA_VERSION, schema_of
+from lt3d.io.store import Dataset, Store, file_digest, write_manifest
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "_manifest.json"
+_INPUTS = "_inputs.json"
+_PARTIAL = ".partial"
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_TOKEN_RE = re.compile(r"^[A-Za-z0-9._-]+$")
+KINDS = ("3d", "2d")
+MODALITIES = ("lidar", "camera")
+
+#: scene token -> that scene's detections, as a container or as a table of the spec's schema.
+ComputeScene = Callable[[str], Detections3D | Detections2D | pa.Table]
+
+
+def canonical_json(value: Any) -> str:
+    """Canonical JSON text: sorted keys, no spaces, ASCII, no NaN or infinity.
+
+    Raises:
+        ValueError: the value is not representable in JSON.
+    """
+    try:
+        return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"expected a JSON-serialisable value, got {value!r:.80} ({exc})") from None
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """What identifies a detector run (all of it goes into the cache key).
+
+    Attributes:
+        name: detector name ([A-Za-z0-9._-], starting with a letter or digit); prefixes the key.
+        version: detector version.
+        config: the detector's configuration (JSON-serialisable; hashed as canonical JSON, so
+            ``1`` and ``1.0`` are different configs).
+        weights: the weights file whose SHA-256 goes into the key, or None (``"none"``).
+        taxonomy: the taxonomy of the output classes.
+        kind: ``3d`` (Detections3D) or ``2d`` (Detections2D).
+        modality: ``lidar`` or ``camera`` (``2d`` requires ``camera``).
+    """
+
+    name: str
+    version: str
+    config: Mapping[str, Any] = field(default_factory=dict, hash=False)
+    weights: Path | None = None
+    taxonomy: str = "nuscenes-lt3d"
+    kind: str = "3d"
+    modality: str = "lidar"
+
+    def __post_init__(self) -> None:
+        if not _NAME_RE.match(self.name):
+            raise ValueError(f"DetectorSpec.name: expected [A-Za-z0-9._-], got {self.name!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"DetectorSpec.kind: expected one of {KINDS}, got {self.kind!r}")
+        if self.modality not in MODALITIES:
+            raise ValueError(
+                f"DetectorSpec.modality: expected one of {MODALITIES}, got {self.modality!r}"
+            )
+        if self.kind == "2d" and self.modality != "camera":
+            raise ValueError(
+                f"DetectorSpec: 2d detections need modality 'camera', got {self.modality!r}"
+            )
+        self.config_json()
+
+    @property
+    def table(self) -> str:
+        """The schema of the output: ``detections_3d`` or ``detections_2d``."""
+        return "detections_3d" if self.kind == "3d" else "detections_2d"
+
+    def config_json(self) -> str:
+        """The config as canonical JSON."""
+        return canonical_json(dict(self.config))
+
+    def config_hash(self) -> str:
+        """SHA-256 of :meth:`config_json`."""
+        return _sha256(self.config_json())
+
+    def weights_digest(self) -> str:
+        """SHA-256 of the weights file, or ``"none"``.
+
+        Raises:
+            InputError: the weights file cannot be read.
+        """
+        if self.weights is None:
+            return "none"
+        try:
+            return file_digest(Path(self.weights))
+        except OSError as exc:
+            raise InputError(
+                f"cannot read weights: {exc.strerror}", file=str(self.weights)
+            ) from None
+
+    def key_inputs(self, dataset: Dataset, split: str) -> dict[str, Any]:
+        """Everything the cache key is derived from."""
+        return {
+            "detector": {
+                "name": self.name,
+                "version": self.version,
+                "config": dict(self.config),
+                "weights_sha256": self.weights_digest(),
+                "taxonomy": self.taxonomy,
+                "kind": self.kind,
+                "modality": self.modality,
+            },
+            "dataset_fingerprint": dataset.fingerprint,
+            "split": split,
+            "schema_version": SCHEMA_VERSION,
+        }
+
+
+def key_of(name: str, inputs: Mapping[str, Any]) -> str:
+    """The cache key of a detector name and its key inputs."""
+    return f"{name}-{_sha256(canonical_json(dict(inputs)))[:16]}"
+
+
+@dataclass(frozen=True)
+class CacheEntry:
+    """A committed cache entry.
+
+    Attributes:
+        key: the cache key.
+        path: the entry's folder.
+        status: ``computed``, ``cached`` or ``resumed (k of n scenes reused)``.
+        manifest: the entry's manifest.
+    """
+
+    key: str
+    path: Path
+    status: str
+    manifest: Mapping[str, Any]
+
+    @property
+    def table(self) -> str:
+        """``detections_3d`` or ``detections_2d``."""
+        return str(self.manifest["table"])
+
+    @property
+    def rows(self) -> int:
+        """Number of detections."""
+        return int(self.manifest["rows"])
+
+    @property
+    def scenes(self) -> list[dict[str, Any]]:
+        """Per scene: ``scene_token``, ``file``, ``rows``, ``sha256``."""
+        return list(self.manifest["scenes"])
+
+    @property
+    def taxonomy(self) -> str:
+        """The taxonomy of the classes."""
+        return str(self.manifest["inputs"]["detector"]["taxonomy"])
+
+
+class DetectionCache:
+    """The detection cache of a store (see the module docstring).
+
+    Args:
+        store: the store, or its root (default ``$LT3D_STORE``, else ``./data``).
+    """
+
+    def __init__(self, store: Store | str | Path | None = None) -> None:
+        self.store = store if isinstance(store, Store) else Store(store)
+        self.root = self.store.root / "detections"
+
+    # -- keys ----------------------------------------------------------------------------------
+    def key(self, spec: DetectorSpec, dataset: Dataset, split: str) -> str:
+        """The key a run of ``spec`` on ``dataset``/``split`` is stored under."""
+        return key_of(spec.name, spec.key_inputs(dataset, split))
+
+    def has(self, key: str) -> bool:
+        """Whether ``key`` is committed."""
+        return _TOKEN_RE.match(key) is not None and (self.root / key / MANIFEST).is_file()
+
+    # -- running -------------------------------------------------------------------------------
+    def run(
+        self,
+        spec: DetectorSpec,
+        dataset: Dataset,
+        split: str,
+        compute_scene: ComputeScene,
+        *,
+        notes: Mapping[str, Any] | None = None,
+    ) -> CacheEntry:
+        """Return the entry of ``spec`` on the split, computing only what is not stored.
+
+        Args:
+            spec: the detector.
+            dataset: the dataset.
+            split: the split; its scenes are computed in scene-table order.
+            compute_scene: scene token -> the detections of that scene's samples: a
+                :class:`Detections3D` for kind ``3d``, :class:`Detections2D` for ``2d``, or an
+                Arrow table of the spec's schema (``detections_3d`` / ``detections_2d``) whose
+                classes are names of the spec's taxonomy.
+            notes: extra facts recorded in the manifest, not part of the key (e.g. a source
+                path).
+
+        Returns:
+            The committed entry; ``status`` says whether it was ``computed``, ``cached`` or
+            ``resumed (k of n scenes reused)``.
+
+        Raises:
+            InputError: the split is empty, the taxonomy is not the dataset's, or
+                ``compute_scene`` returned detections of the wrong type or taxonomy, or of
+                samples (images) that are not the scene's.
+            Exception: whatever ``compute_scene`` raises; the scenes finished before are kept
+                in the staging area for the next run.
+        """
+        check_taxonomy(dataset, spec.taxonomy)
+        inputs = spec.key_inputs(dataset, split)
+        key = key_of(spec.name, inputs)
+        final = self.root / key
+        if (final / MANIFEST).is_file():
+            log.info("%s: cached", key)
+            return CacheEntry(key, final, "cached", _read_manifest(final))
+        scenes = split_scenes(dataset, split)
+        for scene in scenes:
+            if not _TOKEN_RE.match(scene):
+                raise InputError(
+                    "expected a scene token of [A-Za-z0-9._-] (it names a folder), got another",
+                    file=str(dataset.table_path("scenes")),
+                    record=scene,
+                    field="scene_token",
+                )
+        checker = _SceneChecker(spec, dataset)
+        staging = self._stage(key, inputs)
+        reused = 0
+        records: list[dict[str, Any]] = []
+        for i, scene in enumerate(scenes):
+            rel = f"scene={scene}/part.parquet"
+            path = staging / rel
+            table = _read_staged(path, spec.table, scene)
+            if table is not None:
+                reused += 1
+            else:
+                log.info("%s: computing scene %d of %d (%s)", key, i + 1, len(scenes), scene)
+                table = checker.check(compute_scene(scene), scene)
+                write_table(table, path, spec.table)
+            records.append(
+                {
+                    "scene_token": scene,
+                    "file": rel,
+                    "rows": table.num_rows,
+                    "sha256": file_digest(path),
+                }
+            )
+        status = "computed" if reused == 0 else f"resumed ({reused} of {len(scenes)} scenes reused)"
+        manifest = {
+            "key": key,
+            "status": "complete",
+            "table": spec.table,
+            "inputs": inputs,
+            "config_hash": spec.config_hash(),
+            "dataset": {"name": dataset.name, "fingerprint": dataset.fingerprint},
+            "split": split,
+            "scenes": records,
+            "rows": sum(r["rows"] for r in records),
+            "schema_version": SCHEMA_VERSION,
+            "lt3d_version": lt3d.__version__,
+            "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+            "run": {
+                "status": status,
+                "scenes_reused": reused,
+                "scenes_computed": len(scenes) - reused,
+            },
+            "notes": dict(notes or {}),
+        }
+        write_manifest(staging / MANIFEST, manifest)
+        (staging / _INPUTS).unlink(missing_ok=True)
+        if not self._commit(staging, final):
+            log.info("%s: committed meanwhile by another run; using it", key)
+            return CacheEntry(key, final, "cached", _read_manifest(final))
+        log.info("%s: %s (%d detections, %d scenes)", key, status, manifest["rows"], len(scenes))
+        return CacheEntry(key, final, status, manifest)
+
+    def _stage(self, key: str, inputs: Mapping[str, Any]) -> Path:
+        """The staging folder of ``key``, emptied if it holds another run's inputs."""
+        staging = self.root / f"{key}{_PARTIAL}"
+        text = _inputs_text(inputs)
+        marker = staging / _INPUTS
+        if staging.exists() and _staged_inputs(staging) != text:
+            shutil.rmtree(staging)
+        elif staging.exists():
+            log.info("%s: resuming from %s", key, staging)
+        staging.mkdir(parents=True, exist_ok=True)
+        if not marker.is_file():
+            tmp = marker.with_name(f".{_INPUTS}.tmp-{os.getpid()}")
+            tmp.write_text(text)
+            os.replace(tmp, marker)
+        return staging
+
+    def _commit(self, staging: Path, final: Path) -> bool:
+        """Rename the staging folder to the entry; False if another run committed it first."""
+        if (final / MANIFEST).is_file():
+            shutil.rmtree(staging, ignore_errors=True)
+            return False
+        if final.exists():  # a folder without manifest: debris of a failed removal
+            shutil.rmtree(final)
+        try:
+            os.replace(staging, final)
+        except OSError:
+            if (final / MANIFEST).is_file():
+                shutil.rmtree(staging, ignore_errors=True)
+                return False
+            raise
+        return True
+
+    # -- reading -------------------------------------------------------------------------------
+    def entries(self) -> list[CacheEntry]:
+        """The committed entries, by key."""
+        if not self.root.is_dir():
+            return []
+        out = []
+        for p in sorted(self.root.iterdir()):
+            if p.name.startswith(".") or p.name.endswith(_PARTIAL):
+                continue
+            if (p / MANIFEST).is_file():
+                out.append(CacheEntry(p.name, p, "cached", _read_manifest(p)))
+        return out
+
+    def partial_keys(self) -> dict[str, int]:
+        """Keys of interrupted runs -> number of scenes finished in their staging area."""
+        if not self.root.is_dir():
+            return {}
+        return {
+            p.name.removesuffix(_PARTIAL): len(list(p.glob("scene=*/part.parquet")))
+            for p in sorted(self.root.iterdir())
+            if p.is_dir() and p.name.endswith(_PARTIAL)
+        }
+
+    def resolve(self, key: str) -> str:
+        """The committed key equal to ``key``, or the only one starting with it.
+
+        Raises:
+            UnknownName: no such key, or a prefix of several.
+        """
+        keys = [e.name for e in self.root.iterdir()] if self.root.is_dir() else []
+        committed = sorted(
+            k for k in keys if not k.endswith(_PARTIAL) and (self.root / k / MANIFEST).is_file()
+        )
+        if key in committed:
+            return key
+        matches = [k for k in committed if key and k.startswith(key)]
+        if len(matches) == 1:
+            return matches[0]
+        if matches:
+            raise UnknownName(f"detection key prefix {key!r} matches several entries: {matches}")
+        raise UnknownName(
+            f"no detections {key!r} in store {self.store.root}; entries here: {committed}"
+        )
+
+    def get(self, key: str) -> CacheEntry:
+        """The committed entry of ``key`` (or of a unique key prefix)."""
+        key = self.resolve(key)
+        return CacheEntry(key, self.root / key, "cached", _read_manifest(self.root / key))
+
+    def open(self, key: str) -> pa.Table:
+        """All detections of an entry, scene after scene, as one table of its schema."""
+        entry = self.get(key)
+        parts = [read_table(entry.path / s["file"], entry.table) for s in entry.scenes]
+        if not parts:
+            return schema_of(entry.table).empty_table()
+        return pa.concat_tables(parts)
+
+    def detections(self, key: str) -> Detections3D | Detections2D:
+        """All detections of an entry as a container."""
+        entry = self.get(key)
+        cls = Detections3D if entry.table == "detections_3d" else Detections2D
+        return cls.from_arrow(self.open(entry.key), entry.taxonomy, origin=str(entry.path))
+
+    def remove(self, key: str) -> str:
+        """Remove a committed entry (or the staging area of an interrupted run, by exact key).
+
+        Returns:
+            The key removed.
+
+        Raises:
+            UnknownName: no such entry.
+        """
+        staging = self.root / f"{key}{_PARTIAL}"
+        if key in self.partial_keys() and not self.has(key):
+            shutil.rmtree(staging)
+            return key
+        key = self.resolve(key)
+        trash = self.root / f".trash-{key}-{uuid.uuid4().hex[:8]}"
+        os.replace(self.root / key, trash)
+        shutil.rmtree(trash, ignore_errors=True)
+        staging = self.root / f"{key}{_PARTIAL}"
+        if staging.exists():
+            shutil.rmtree(staging)
+        return key
+
+
+def _inputs_text(inputs: Mapping[str, Any]) -> str:
+    return json.dumps(dict(inputs), indent=2, sort_keys=True) + "\n"
+
+
+def _staged_inputs(staging: Path) -> str | None:
+    """The key inputs a staging folder was made for (None if unknown)."""
+    marker = staging / _INPUTS
+    try:
+        if marker.is_file():
+            return marker.read_text()
+        if (staging / MANIFEST).is_file():  # died between the manifest and the rename
+            return _inputs_text(json.loads((staging / MANIFEST).read_text())["inputs"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return None
+
+
+def _read_manifest(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads((path / MANIFEST).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SchemaError(f"{path / MANIFEST}: unreadable cache manifest ({exc})") from None
+    if not isinstance(doc, dict):
+        raise SchemaError(f"{path / MANIFEST}: expected a JSON object")
+    return doc
+
+
+def _read_staged(path: Path, table: str, scene: str) -> pa.Table | None:
+    """A scene file finished by an earlier run, or None if absent or unusable."""
+    if not path.is_file():
+        return None
+    try:
+        t = read_table(path, table)
+    except (LT3DError, OSError, pa.ArrowException) as exc:
+        log.warning("%s: not reusable (%s); recomputing the scene", path, exc)
+        return None
+    if t.num_rows and not pc.all(pc.equal(t.column("scene_token"), scene)).as_py():
+        log.warning("%s: holds detections of another scene; recomputing it", path)
+        return None
+    return t
+
+
+class _SceneChecker:
+    """Checks a detector's output for one scene against the dataset; returns it canonical."""
+
+    def __init__(self, spec: DetectorSpec, dataset: Dataset) -> None:
+        self.spec = spec
+        self.origin = f"detector {spec.name} {spec.version}"
+        self.samples = dataset_samples(dataset)
+        self.images = camera_images(dataset) if spec.kind == "2d" else None
+
+    def _fail(self, dets: Detections3D | Detections2D, mask: Any, field: str, msg: str) -> None:
+        bad = np.nonzero(np.asarray(mask))[0]
+        if len(bad):
+            raise InputError(
+                msg, file=self.origin, record=dets.records([int(bad[0])])[0], field=field
+            )
+
+    def check(self, dets: Detections3D | Detections2D | pa.Table, scene: str) -> pa.Table:
+        want = Detections3D if self.spec.kind == "3d" else Detections2D
+        if isinstance(dets, pa.Table):
+            dets = want.from_arrow(dets, self.spec.taxonomy, origin=self.origin)
+        if not isinstance(dets, want):
+            raise InputError(
+                f"expected {want.__name__} for scene {scene}, got {type(dets).__name__}",
+                file=self.origin,
+            )
+        if dets.taxonomy != self.spec.taxonomy:
+            raise InputError(
+                f"expected classes of taxonomy {self.spec.taxonomy!r}, got {dets.taxonomy!r}",
+                file=self.origin,
+                record=scene,
+            )
+        self._fail(
+            dets,
+            ~np.asarray(pc.equal(dets.scene_token, scene).to_numpy(zero_copy_only=False)),
+            "scene_token",
+            f"expected scene {scene}, got another",
+        )
+        pos = pc.index_in(dets.sample_token, value_set=self.samples.column("sample_token"))
+        self._fail(
+            dets,
+            ~np.asarray(pos.is_valid().to_numpy(zero_copy_only=False)),
+            "sample_token",
+            "expected a sample of the dataset, got an unknown token",
+        )
+        of_scene = self.samples.column("scene_token").combine_chunks().take(pos)
+        self._fail(
+            dets,
+            ~np.asarray(pc.equal(of_scene, scene).to_numpy(zero_copy_only=False)),
+            "sample_token",
+            f"expected a sample of scene {scene}, got one of another scene",
+        )
+        if isinstance(dets, Detections2D) and self.images is not None:
+            keys = image_key(self.images.column("sample_token"), self.images.column("channel"))
+            img = pc.index_in(image_key(dets.sample_token, dets.channel), value_set=keys)
+            self._fail(
+                dets,
+                ~np.asarray(img.is_valid().to_numpy(zero_copy_only=False)),
+                "channel",
+                "expected a camera image of the sample, got no camera record",
+            )
+            sdt = self.images.column("sample_data_token").combine_chunks().take(img)
+            same = pc.equal(sdt, dets.sample_data_token).to_numpy(zero_copy_only=False)
+            self._fail(
+                dets,
+                ~np.asarray(same),
+                "sample_data_token",
+                "expected the sample_data token of the sample's camera image, got another",
+            )
+        return dets.take(canonical_order(dets, self.samples)).to_arrow()

@@ -1,0 +1,203 @@
+"""``lt3d detections ...``: import, export, list, show and remove cached detections.
+
+A typer sub-app; the main CLI mounts it with ``app.add_typer(detections_app, name="detections")``.
+Errors exit with status 2 and name the file, the record and the field.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich import box
+from rich.console import Console
+from rich.table import Table
+
+from lt3d.errors import LT3DError
+
+app = typer.Typer(
+    help="Import, export, list and remove cached detections.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+
+console = Console()
+err_console = Console(stderr=True)
+
+StoreOpt = Annotated[
+    Path | None,
+    typer.Option("--store", help="Store root (default: $LT3D_STORE, else ./data)."),
+]
+
+
+def _fail(exc: Exception) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True, markup=True)
+    return typer.Exit(code=2)
+
+
+def _say(text: str) -> None:
+    console.print(text, highlight=False, soft_wrap=True, markup=False)
+
+
+@app.command("import")
+def import_cmd(
+    fmt: Annotated[str, typer.Argument(metavar="FORMAT", help="nusc, coco or txt.")],
+    path: Annotated[Path, typer.Argument(help="The file (for txt: the folder of .txt files).")],
+    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
+    split: Annotated[str, typer.Option(help="Split the detections' samples are in.")],
+    name: Annotated[
+        str, typer.Option("--name", "--detector", help="Detector name (prefixes the key).")
+    ],
+    detector_version: Annotated[str, typer.Option(help="Detector version.")] = "import",
+    modality: Annotated[
+        str | None, typer.Option(help="lidar or camera (default lidar for nusc, else camera).")
+    ] = None,
+    taxonomy: Annotated[str, typer.Option(help="Taxonomy of the classes.")] = "nuscenes-lt3d",
+    image_list: Annotated[
+        Path | None, typer.Option(help="COCO: JSON mapping image ids to sample_token + channel.")
+    ] = None,
+    categories: Annotated[
+        Path | None,
+        typer.Option(help="coco/txt: JSON category list (id -> class); default taxonomy order."),
+    ] = None,
+    store: StoreOpt = None,
+) -> None:
+    """Import a detections file into the cache (validated first; nothing cached on error)."""
+    from lt3d.detections.cache import DetectionCache
+    from lt3d.detections.formats import load_categories
+    from lt3d.detections.stage import import_detections
+
+    try:
+        cache = DetectionCache(store)
+        ds = cache.store.open_dataset(dataset)
+        cats = load_categories(categories) if categories is not None else None
+        entry = import_detections(
+            cache,
+            fmt,
+            path,
+            ds,
+            split,
+            name,
+            version=detector_version,
+            modality=modality,
+            taxonomy=taxonomy,
+            image_list=image_list,
+            categories=cats,
+        )
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    _say(
+        f"{entry.key}: {entry.status} ({entry.rows} detections in {len(entry.scenes)} "
+        f"scene(s), {entry.table})"
+    )
+
+
+@app.command("export")
+def export_cmd(
+    key: Annotated[str, typer.Argument(help="Entry key (or a unique prefix).")],
+    out: Annotated[Path, typer.Option(help="Output file.")],
+    fmt: Annotated[
+        str | None,
+        typer.Option("--format", help="nusc (3D) or coco (2D); default by the entry's kind."),
+    ] = None,
+    categories: Annotated[
+        Path | None, typer.Option(help="coco: JSON category list (id -> class).")
+    ] = None,
+    dataset: Annotated[
+        str | None, typer.Option(help="Dataset name (default: the entry's dataset).")
+    ] = None,
+    store: StoreOpt = None,
+) -> None:
+    """Export an entry to a nuScenes submission JSON or COCO results JSON."""
+    from lt3d.detections.cache import DetectionCache
+    from lt3d.detections.formats import load_categories
+    from lt3d.detections.stage import export_detections
+
+    try:
+        cache = DetectionCache(store)
+        entry = cache.get(key)
+        ds = cache.store.open_dataset(dataset) if dataset is not None else None
+        cats = load_categories(categories) if categories is not None else None
+        chosen = fmt or ("nusc" if entry.table == "detections_3d" else "coco")
+        path = export_detections(cache, entry.key, chosen, out, dataset=ds, categories=cats)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    _say(f"{entry.key}: {entry.rows} detections written to {path} ({chosen})")
+
+
+@app.command("ls")
+def ls_cmd(
+    store: StoreOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """List the cached detections (and interrupted runs)."""
+    from lt3d.detections.cache import DetectionCache
+
+    try:
+        cache = DetectionCache(store)
+        entries = cache.entries()
+        partial = cache.partial_keys()
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    rows = [
+        {
+            "key": e.key,
+            "detector": e.manifest["inputs"]["detector"]["name"],
+            "version": e.manifest["inputs"]["detector"]["version"],
+            "table": e.table,
+            "dataset": e.manifest["dataset"]["name"],
+            "split": e.manifest["split"],
+            "scenes": len(e.scenes),
+            "rows": e.rows,
+            "created_at": e.manifest["created_at"],
+        }
+        for e in entries
+    ]
+    if as_json:
+        _say(json.dumps({"entries": rows, "interrupted": partial}, indent=2, sort_keys=True))
+        return
+    if not rows:
+        _say(f"no cached detections in {cache.root}")
+    else:
+        t = Table(title=f"cached detections in {cache.root}", box=box.SIMPLE_HEAD)
+        shown = ("key", "table", "dataset", "split", "scenes", "rows")
+        for col in shown:
+            t.add_column(col, justify="right" if col in ("scenes", "rows") else "left",
+                         no_wrap=col == "key", overflow="fold")
+        for r in rows:
+            t.add_row(*(str(r[c]).removeprefix("detections_") for c in shown))
+        console.print(t)
+    for key, n in partial.items():
+        _say(f"interrupted run {key}: {n} scene(s) staged; the next run resumes it (or `rm {key}`)")
+
+
+@app.command("show")
+def show_cmd(
+    key: Annotated[str, typer.Argument(help="Entry key (or a unique prefix).")],
+    store: StoreOpt = None,
+) -> None:
+    """Print an entry's manifest."""
+    from lt3d.detections.cache import DetectionCache
+
+    try:
+        entry = DetectionCache(store).get(key)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    _say(json.dumps(entry.manifest, indent=2, sort_keys=True))
+
+
+@app.command("rm")
+def rm_cmd(
+    key: Annotated[str, typer.Argument(help="Entry key (a unique prefix, or an interrupted run).")],
+    store: StoreOpt = None,
+) -> None:
+    """Remove an entry (or an interrupted run's staging area)."""
+    from lt3d.detections.cache import DetectionCache
+
+    try:
+        removed = DetectionCache(store).remove(key)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    _say(f"removed {removed}")

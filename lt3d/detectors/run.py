@@ -1,0 +1,56 @@
+"""The detection stage: run a registered detector over a split, scene by scene, into the cache."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from lt3d.detections.cache import CacheEntry, DetectionCache, DetectorSpec
+from lt3d.detectors.registry import get_detector
+from lt3d.detectors.scene import load_scene
+from lt3d.detectors.sim import TAXONOMY
+from lt3d.io.store import Store
+
+
+def run_detector(
+    name: str,
+    dataset: str,
+    split: str,
+    store: Store | str | Path | None = None,
+    *,
+    seed: int = 0,
+    overrides: dict[str, Any] | None = None,
+    on_scene: Callable[[str], None] | None = None,
+) -> CacheEntry:
+    """Run detector ``name`` on ``split`` of ``dataset``; return its cache entry.
+
+    The cache key covers the detector's name, profile version, parameters (with ``overrides``),
+    seed and the dataset's fingerprint and split: a second run with the same inputs computes
+    nothing; an interrupted run resumes with the missing scenes.
+    """
+    store = store if isinstance(store, Store) else Store(store)
+    ds = store.open_dataset(dataset)
+    reg = get_detector(name)
+    params = reg.params(overrides)
+    spec = DetectorSpec(
+        name=name,
+        version=str(reg.version),
+        config={"params": params, "seed": seed, "simulated": reg.simulated},
+        taxonomy=TAXONOMY,
+        kind="3d" if reg.table == "detections_3d" else "2d",
+        modality="lidar" if reg.modality == "lidar" else "camera",
+    )
+
+    def compute(scene_token: str) -> pa.Table:
+        table = reg.run(load_scene(ds, scene_token), ds.dataroot, seed, params)
+        if on_scene is not None:
+            on_scene(scene_token)
+        return table
+
+    return DetectionCache(store).run(
+        spec, ds, split, compute,
+        notes={"simulated": reg.simulated, "description": reg.description},
+    )

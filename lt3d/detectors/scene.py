@@ -1,0 +1,58 @@
+"""The per-scene inputs a detector sees, read once from an ingested dataset."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from lt3d.io.store import Dataset
+
+
+@dataclass(frozen=True)
+class SceneInputs:
+    """One scene of a dataset.
+
+    Attributes:
+        scene_token: the scene.
+        samples: the scene's samples (``samples`` columns), by time.
+        annotations: the scene's GT (``annotations`` columns) with ``_sample`` (row of the sample
+            in ``samples``) and ``ego_dist_m`` (BEV distance to the ego at the key frame).
+        cameras: the scene's key-frame camera records (``sensors`` columns), with ``_sample``.
+    """
+
+    scene_token: str
+    samples: pa.Table
+    annotations: pa.Table
+    cameras: pa.Table
+
+
+def scene_seed(seed: int, scene_token: str) -> np.random.Generator:
+    """A random stream that depends only on the seed and the scene (not on the order of runs)."""
+    h = int.from_bytes(hashlib.sha256(scene_token.encode()).digest()[:8], "little")
+    return np.random.default_rng([seed, h])
+
+
+def load_scene(dataset: Dataset, scene_token: str) -> SceneInputs:
+    """Read one scene's samples, annotations and camera records."""
+    samples = dataset.read("samples").filter(pc.equal(pc.field("scene_token"), scene_token))
+    samples = samples.sort_by("sample_index")
+    tokens = samples.column("sample_token")
+    ann = dataset.read("annotations").filter(pc.equal(pc.field("scene_token"), scene_token))
+    pos = pc.index_in(ann.column("sample_token"), value_set=tokens)
+    ann = ann.append_column("_sample", pos)
+    s = pos.to_numpy(zero_copy_only=False).astype(np.int64) if ann.num_rows else np.zeros(0, int)
+    ex = samples.column("ego_tx_m").to_numpy()[s] if ann.num_rows else np.zeros(0)
+    ey = samples.column("ego_ty_m").to_numpy()[s] if ann.num_rows else np.zeros(0)
+    dx = ann.column("tx_m").to_numpy() - ex
+    dy = ann.column("ty_m").to_numpy() - ey
+    ann = ann.append_column("ego_dist_m", pa.array(np.sqrt(dx * dx + dy * dy)))
+    sensors = dataset.read("sensors")
+    cams = sensors.filter(
+        (pc.field("modality") == "camera") & pc.field("sample_token").isin(tokens)
+    )
+    cams = cams.append_column("_sample", pc.index_in(cams.column("sample_token"), value_set=tokens))
+    return SceneInputs(scene_token, samples, ann, cams)

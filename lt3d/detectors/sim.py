@@ -1,0 +1,299 @@
+"""Simulated detectors (``sim-lidar``, ``sim-camera-2d``, ``sim-camera-3d``): SIMULATED outputs.
+
+Each is a pure function of one scene's GT, a profile (``data/sim.toml``, overridable) and a seed,
+vectorised over the scene's boxes. See ``data/sim.toml`` for what each profile reproduces.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from functools import cache
+from importlib import resources
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from lt3d.detectors.scene import SceneInputs, scene_seed
+from lt3d.geometry.boxes import Boxes3D
+from lt3d.geometry.camera import CameraBatch, project_boxes_to_cameras
+from lt3d.geometry.se3 import quat_from_yaw, yaw_from_quat
+from lt3d.taxonomy import load_taxonomy
+from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
+
+TAXONOMY = "nuscenes-lt3d"
+
+
+@cache
+def profiles() -> dict[str, dict[str, Any]]:
+    """The shipped error profiles, by detector name."""
+    text = resources.files("lt3d.detectors").joinpath("data", "sim.toml").read_text()
+    return tomllib.loads(text)
+
+
+def profile(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A detector's profile with ``overrides`` applied (unknown keys are an error)."""
+    base = dict(profiles()[name])
+    for k, v in (overrides or {}).items():
+        if k not in base:
+            raise ValueError(f"{name}: unknown parameter {k!r}; expected one of {sorted(base)}")
+        base[k] = v
+    return base
+
+
+def _logit(p: NDArrayF64) -> NDArrayF64:
+    q = np.clip(p, 1e-6, 1 - 1e-6)
+    return np.asarray(np.log(q / (1 - q)), dtype=np.float64)
+
+
+def _beta(rng: np.random.Generator, ab: list[float], n: int) -> NDArrayF64:
+    return np.asarray(rng.beta(ab[0], ab[1], n), dtype=np.float64)
+
+
+def _gt(scene: SceneInputs) -> tuple[Any, NDArrayI64, NDArrayBool]:
+    """GT rows with an LT3D class, their class codes and whether they exist at all."""
+    tax = load_taxonomy(TAXONOMY)
+    ann = scene.annotations
+    names = ann.column("class_nuscenes_lt3d").to_pylist()
+    codes = np.array([tax.classes.index(c) if c is not None else -1 for c in names], dtype=np.int64)
+    return ann, codes, codes >= 0
+
+
+def _detections_3d(
+    scene: SceneInputs, sample: NDArrayI64, cls: NDArrayI64, score: NDArrayF64,
+    center: NDArrayF64, lwh: NDArrayF64, yaw: NDArrayF64, vel: NDArrayF64,
+) -> pa.Table:
+    tax = load_taxonomy(TAXONOMY)
+    order = np.lexsort((-score, sample))  # per sample, by descending score
+    sample, cls, score = sample[order], cls[order], score[order]
+    center, lwh, yaw, vel = center[order], lwh[order], yaw[order], vel[order]
+    first = np.searchsorted(sample, sample, side="left")
+    q = quat_from_yaw(yaw) if len(yaw) else np.zeros((0, 4))
+    tokens = np.array(scene.samples.column("sample_token").to_pylist(), dtype=object)
+    n = len(sample)
+    return pa.table({
+        "sample_token": pa.array(list(tokens[sample]) if n else [], pa.string()),
+        "scene_token": pa.array([scene.scene_token] * n, pa.string()),
+        "detection_index": pa.array((np.arange(n) - first).astype(np.int32)),
+        "class_name": pa.array([tax.classes[c] for c in cls], pa.string()),
+        "score": pa.array(score),
+        "tx_m": center[:, 0], "ty_m": center[:, 1], "tz_m": center[:, 2],
+        "length_m": lwh[:, 0], "width_m": lwh[:, 1], "height_m": lwh[:, 2],
+        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+        "vx_m_per_s": vel[:, 0], "vy_m_per_s": vel[:, 1],
+        "attribute_name": pa.array([None] * n, pa.string()),
+        "logit": pa.array(_logit(score)),
+    })
+
+
+def _columns(ann: Any, names: tuple[str, ...]) -> NDArrayF64:
+    return np.column_stack([np.asarray(ann.column(c).to_numpy(), dtype=np.float64)
+                            for c in names]).reshape(ann.num_rows, len(names))
+
+
+def _background(
+    rng: np.random.Generator, scene: SceneInputs, per_sample: float, max_range_m: float,
+    freq: NDArrayF64,
+) -> tuple[NDArrayI64, NDArrayI64, NDArrayF64]:
+    """Random false positives: sample rows, classes (by GT frequency), BEV positions."""
+    n_s = scene.samples.num_rows
+    counts = rng.poisson(per_sample, n_s)
+    sample = np.repeat(np.arange(n_s), counts)
+    k = len(sample)
+    cls = rng.choice(len(freq), size=k, p=freq)
+    r = max_range_m * np.sqrt(rng.uniform(0.02, 1.0, k))
+    a = rng.uniform(-math.pi, math.pi, k)
+    ego = _columns(scene.samples, ("ego_tx_m", "ego_ty_m", "ego_tz_m"))
+    xy = ego[sample, :2] + np.column_stack([r * np.cos(a), r * np.sin(a)])
+    return sample, cls, np.column_stack([xy, ego[sample, 2] + 0.8])
+
+
+def _class_freq(codes: NDArrayI64) -> NDArrayF64:
+    n = len(load_taxonomy(TAXONOMY).classes)
+    f = np.bincount(codes[codes >= 0], minlength=n).astype(np.float64) + 0.5
+    return np.asarray(f / f.sum(), dtype=np.float64)
+
+
+def _class_sizes() -> NDArrayF64:
+    """A typical (l, w, h) per class for false positives (mean of nothing: fixed fallbacks)."""
+    return np.tile([1.0, 1.0, 1.5], (len(load_taxonomy(TAXONOMY).classes), 1))
+
+
+def sim_lidar(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
+    """SIMULATED CenterPoint-like 3D detections of one scene."""
+    tax = load_taxonomy(TAXONOMY)
+    rng = scene_seed(seed, scene.scene_token)
+    ann, codes, has = _gt(scene)
+    dist = ann.column("ego_dist_m").to_numpy()
+    pts = ann.column("num_lidar_pts").to_numpy()
+    recall = p["recall"] * np.exp(-dist / p["recall_range_m"])
+    recall = np.where(pts < p["few_points"], recall * p["few_points_factor"], recall)
+    det = has & (pts >= p["min_lidar_pts"]) & (dist < p["max_range_m"])
+    det &= rng.random(len(codes)) < recall
+    idx = np.nonzero(det)[0]
+    k = len(idx)
+    center = _columns(ann, ("tx_m", "ty_m", "tz_m"))[idx]
+    sigma = p["trans_sigma_m"] + p["trans_sigma_per_m"] * dist[idx]
+    center[:, :2] += rng.normal(0, 1, (k, 2)) * sigma[:, None]
+    lwh = _columns(ann, ("length_m", "width_m", "height_m"))[idx]
+    lwh *= np.exp(rng.normal(0, p["size_sigma_rel"], (k, 3)))
+    yaw = yaw_from_quat(_columns(ann, ("qw", "qx", "qy", "qz"))[idx]) if k else np.zeros(0)
+    yaw = yaw + rng.normal(0, p["yaw_sigma_rad"], k)
+    vel = np.nan_to_num(_columns(ann, ("vx_m_per_s", "vy_m_per_s"))[idx])
+    vel += rng.normal(0, p["vel_sigma_m_per_s"], (k, 2))
+    cls = codes[idx].copy()
+    for src, (dst, prob) in p["confusion"].items():
+        m = (cls == tax.classes.index(src)) & (rng.random(k) < prob)
+        cls[m] = tax.classes.index(dst)
+    score = _beta(rng, p["score_tp"], k)
+    sample = ann.column("_sample").to_numpy(zero_copy_only=False).astype(np.int64)[idx]
+    parts = [(sample, cls, score, center, lwh, yaw, vel)]
+    # High-scoring false positives on rare classes, on objects of their dominant sibling.
+    for src, targets in p["rare_fp"].items():
+        on = np.nonzero(cls == tax.classes.index(src))[0]
+        for dst, prob in targets:
+            pick = on[rng.random(len(on)) < prob]
+            j = len(pick)
+            c2 = center[pick] + np.column_stack([rng.normal(0, 0.2, (j, 2)), np.zeros(j)])
+            parts.append((sample[pick], np.full(j, tax.classes.index(dst)),
+                          _beta(rng, p["rare_fp_score"], j), c2, lwh[pick], yaw[pick], vel[pick]))
+    # Background false positives.
+    bs, bc, bxyz = _background(rng, scene, p["background_fp_per_sample"], p["max_range_m"],
+                               _class_freq(codes))
+    j = len(bs)
+    parts.append((bs, bc, _beta(rng, p["score_fp"], j), bxyz, _class_sizes()[bc],
+                  rng.uniform(-math.pi, math.pi, j), np.zeros((j, 2))))
+    cat = [np.concatenate([part[i] for part in parts]) for i in range(7)]
+    return _detections_3d(scene, *cat)
+
+
+def sim_camera_3d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
+    """SIMULATED FCOS3D-like monocular 3D detections: good classes, poor depth."""
+    tax = load_taxonomy(TAXONOMY)
+    rng = scene_seed(seed + 3_000_003, scene.scene_token)
+    ann, codes, has = _gt(scene)
+    dist = ann.column("ego_dist_m").to_numpy()
+    vis = np.array(ann.column("visibility_level").to_pylist(), dtype=object)
+    ok = has & (dist < p["max_range_m"])
+    if p["visible_only"]:
+        ok &= vis != "v0-40"
+    ok &= rng.random(len(codes)) < p["recall"] * np.exp(-dist / p["recall_range_m"])
+    idx = np.nonzero(ok)[0]
+    k = len(idx)
+    sample = ann.column("_sample").to_numpy(zero_copy_only=False).astype(np.int64)[idx]
+    ego = _columns(scene.samples, ("ego_tx_m", "ego_ty_m", "ego_tz_m"))[sample]
+    center = _columns(ann, ("tx_m", "ty_m", "tz_m"))[idx]
+    ray = center[:, :2] - ego[:, :2]
+    d = np.linalg.norm(ray, axis=1, keepdims=True)
+    unit = ray / np.maximum(d, 1e-6)
+    depth_err = rng.normal(0, 1, (k, 1)) * (p["depth_sigma_rel"] * d + p["depth_sigma_per_m"] * d)
+    lateral = rng.normal(0, p["lateral_sigma_m"], (k, 1)) * np.column_stack([-unit[:, 1],
+                                                                            unit[:, 0]])
+    center[:, :2] += unit * depth_err + lateral
+    lwh = _columns(ann, ("length_m", "width_m", "height_m"))[idx]
+    lwh *= np.exp(rng.normal(0, p["size_sigma_rel"], (k, 3)))
+    yaw = yaw_from_quat(_columns(ann, ("qw", "qx", "qy", "qz"))[idx]) if k else np.zeros(0)
+    yaw = yaw + rng.normal(0, p["yaw_sigma_rad"], k)
+    cls = codes[idx].copy()
+    wrong = rng.random(k) >= p["class_accuracy"]
+    for i in np.nonzero(wrong)[0]:
+        sib = tax.siblings(tax.classes[cls[i]])
+        cls[i] = tax.classes.index(sib[int(rng.integers(len(sib)))])
+    score = _beta(rng, p["score_tp"], k)
+    bs, bc, bxyz = _background(rng, scene, p["background_fp_per_sample"], p["max_range_m"],
+                               _class_freq(codes))
+    j = len(bs)
+    parts = [(sample, cls, score, center, lwh, yaw, np.zeros((k, 2))),
+             (bs, bc, _beta(rng, p["score_fp"], j), bxyz, _class_sizes()[bc],
+              rng.uniform(-math.pi, math.pi, j), np.zeros((j, 2)))]
+    cat = [np.concatenate([part[i] for part in parts]) for i in range(7)]
+    return _detections_3d(scene, *cat)
+
+
+def sim_camera_2d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
+    """SIMULATED DINO-like 2D detections in every camera image of one scene."""
+    tax = load_taxonomy(TAXONOMY)
+    rng = scene_seed(seed + 2_000_003, scene.scene_token)
+    ann, codes, has = _gt(scene)
+    q = float(p["quality"])
+    lo, hi = p["recall_quality"]
+    acc_lo, acc_hi = p["class_accuracy"]
+    recall_q = lo + (hi - lo) * q
+    accuracy = acc_lo + (acc_hi - acc_lo) * q
+    cams = scene.cameras
+    ann_sample = ann.column("_sample").to_numpy(zero_copy_only=False).astype(np.int64)
+    cam_sample = cams.column("_sample").to_numpy(zero_copy_only=False).astype(np.int64)
+    dist = ann.column("ego_dist_m").to_numpy()
+    vis = ann.column("visibility_level").to_pylist()
+    rv = np.array([p["recall_by_visibility"].get(v, 0.5) if v else 0.5 for v in vis])
+    keep = np.nonzero(has & (dist < p["max_range_m"]))[0]
+    rows: dict[str, list[Any]] = {k: [] for k in ("sample", "cam", "cls", "score", "box")}
+    if len(keep) and cams.num_rows:
+        boxes = Boxes3D.from_columns(ann.take(pa.array(keep)))
+        proj = project_boxes_to_cameras(boxes, CameraBatch.from_columns(cams), hull=True)
+        same = ann_sample[keep][:, None] == cam_sample[None, :]
+        ok = proj.valid & same
+        h = proj.xyxy[..., 3] - proj.xyxy[..., 1]
+        ok &= np.nan_to_num(h) >= p["min_height_px"]
+        b_i, c_i = np.nonzero(ok)
+        g = keep[b_i]
+        pr = rv[g] * np.exp(-dist[g] / p["recall_range_m"]) * recall_q
+        hit = rng.random(len(g)) < pr
+        b_i, c_i, g = b_i[hit], c_i[hit], g[hit]
+        box = proj.xyxy[b_i, c_i].copy()
+        wh = np.column_stack([box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]])
+        jitter = rng.normal(0, 1, (len(g), 4)) * (p["box_sigma_rel"] * np.tile(wh, 2)
+                                                  + p["box_sigma_px"])
+        box += jitter
+        cls = codes[g].copy()
+        for i in np.nonzero(rng.random(len(g)) >= accuracy)[0]:
+            sib = tax.siblings(tax.classes[cls[i]])
+            cls[i] = tax.classes.index(sib[int(rng.integers(len(sib)))])
+        rows["sample"].append(cam_sample[c_i])
+        rows["cam"].append(c_i)
+        rows["cls"].append(cls)
+        rows["score"].append(_beta(rng, p["score_tp"], len(g)))
+        rows["box"].append(box)
+    # Background false positives per image.
+    n_fp = rng.poisson(p["background_fp_per_image"], cams.num_rows)
+    c_fp = np.repeat(np.arange(cams.num_rows), n_fp)
+    k = len(c_fp)
+    w = cams.column("width_px").to_numpy(zero_copy_only=False).astype(float)[c_fp]
+    hgt = cams.column("height_px").to_numpy(zero_copy_only=False).astype(float)[c_fp]
+    bw, bh = rng.uniform(15, 200, k), rng.uniform(15, 200, k)
+    x1, y1 = rng.uniform(0, 1, k) * (w - bw), rng.uniform(0, 1, k) * (hgt - bh)
+    rows["sample"].append(cam_sample[c_fp])
+    rows["cam"].append(c_fp)
+    rows["cls"].append(rng.choice(len(tax.classes), size=k, p=_class_freq(codes)))
+    rows["score"].append(_beta(rng, p["score_fp"], k))
+    rows["box"].append(np.column_stack([x1, y1, x1 + bw, y1 + bh]).reshape(k, 4))
+    cam = np.concatenate(rows["cam"]).astype(np.int64)
+    score = np.concatenate(rows["score"])
+    box = np.concatenate(rows["box"]).reshape(-1, 4)
+    cls_all = np.concatenate(rows["cls"]).astype(np.int64)
+    # Clip to the image; keep boxes with area.
+    wmax = cams.column("width_px").to_numpy(zero_copy_only=False).astype(float)[cam]
+    hmax = cams.column("height_px").to_numpy(zero_copy_only=False).astype(float)[cam]
+    box[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, wmax[:, None])
+    box[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, hmax[:, None])
+    good = (box[:, 2] > box[:, 0]) & (box[:, 3] > box[:, 1])
+    cam, score, box, cls_all = cam[good], score[good], box[good], cls_all[good]
+    order = np.lexsort((-score, cam))
+    cam, score, box, cls_all = cam[order], score[order], box[order], cls_all[order]
+    first = np.searchsorted(cam, cam, side="left")
+    n = len(cam)
+    cam_tokens = np.array(cams.column("sample_data_token").to_pylist(), dtype=object)
+    cam_samples = np.array(cams.column("sample_token").to_pylist(), dtype=object)
+    channels = np.array(cams.column("channel").to_pylist(), dtype=object)
+    return pa.table({
+        "sample_token": pa.array(list(cam_samples[cam]) if n else [], pa.string()),
+        "scene_token": pa.array([scene.scene_token] * n, pa.string()),
+        "sample_data_token": pa.array(list(cam_tokens[cam]) if n else [], pa.string()),
+        "channel": pa.array(list(channels[cam]) if n else [], pa.string()),
+        "detection_index": pa.array((np.arange(n) - first).astype(np.int32)),
+        "class_name": pa.array([tax.classes[c] for c in cls_all], pa.string()),
+        "score": pa.array(score),
+        "x1_px": box[:, 0], "y1_px": box[:, 1], "x2_px": box[:, 2], "y2_px": box[:, 3],
+        "logit": pa.array(_logit(score)),
+    })
