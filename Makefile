@@ -17,6 +17,8 @@ demo: $(STAMP)
 	$(BIN)/lt3d synth $(STORE)/synth --scenes 10 --samples-per-scene 20 --seed 0
 	$(BIN)/lt3d ingest nuscenes $(STORE)/synth --version v1.0-mini --name synth --store $(STORE)
 	$(BIN)/lt3d info synth --store $(STORE)
+	$(BIN)/lt3d detect sim-lidar --dataset synth --split mini_val --store $(STORE) --key-out $(STORE)/keys/sim-lidar
+	$(BIN)/lt3d evaluate "$$(cat $(STORE)/keys/sim-lidar)" --dataset synth --split mini_val --preset lt3d --out $(STORE)/eval/sim-lidar --store $(STORE)
 
 lint: $(STAMP)
 	$(BIN)/ruff check lt3d tests bench scripts

@@ -246,6 +246,9 @@ def detect(
     param: Annotated[
         list[str] | None, typer.Option("--set", help="Override a profile parameter: KEY=JSON.")
     ] = None,
+    key_out: Annotated[
+        Path | None, typer.Option(help="Also write the cache key to this file.")
+    ] = None,
 ) -> None:
     """Run a detector over a split into the detection cache (scene by scene, resumable)."""
     from rich.progress import Progress
@@ -276,3 +279,40 @@ def detect(
         raise _fail(exc) from None
     label = " (SIMULATED)" if reg.simulated else ""
     console.print(f"{detector}{label}: {entry.status}, key {entry.key}, {entry.rows} rows")
+    if key_out is not None:
+        key_out.parent.mkdir(parents=True, exist_ok=True)
+        key_out.write_text(entry.key + "\n")
+
+
+@app.command("evaluate-2d")
+def evaluate_2d_cmd(
+    key: Annotated[str, typer.Argument(help="Cache key of 2D detections.")],
+    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
+    split: Annotated[str, typer.Option(help="Split to evaluate.")],
+    store: StoreOpt = None,
+    out: Annotated[Path | None, typer.Option(help="Write the result as JSON here.")] = None,
+) -> None:
+    """COCO 2D mAP of camera detections against the projected 3D GT."""
+    from lt3d.detections.cache import DetectionCache
+    from lt3d.io.store import Store
+    from lt3d.metrics.eval2d import evaluate_2d
+
+    try:
+        st = Store(store)
+        cache = DetectionCache(st)
+        entry = cache.get(key)
+        if entry.table != "detections_2d":
+            raise LT3DError(f"{key}: expected 2D detections, got {entry.table}")
+        res = evaluate_2d(st.open_dataset(dataset), split, cache.open(entry.key), entry.taxonomy)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    t = Table(title=f"2D detection AP of {entry.key} on {dataset}/{split} (projected 3D GT)")
+    for c in ("class", "GT", "AP", "AP50"):
+        t.add_column(c, justify="left" if c == "class" else "right")
+    for c in res.classes:
+        if res.num_gt[c]:
+            t.add_row(c, str(res.num_gt[c]), f"{res.ap[c]:.3f}", f"{res.ap50[c]:.3f}")
+    console.print(t)
+    console.print(f"mAP {res.map:.4f}  mAP50 {res.map50:.4f}")
+    if out is not None:
+        out.write_text(json.dumps(res.as_dict(), indent=2) + "\n")

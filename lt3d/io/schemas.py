@@ -371,6 +371,25 @@ BREAKDOWN_SUPERCLASS = _schema(
     "recall at the TP threshold per superclass",
 )
 
+GT_2D = _schema(
+    "gt_2d",
+    [
+        _f("sample_token", _STR, doc="the annotation's sample"),
+        _f("sample_data_token", _STR, doc="the camera key frame (sensors.sample_data_token)"),
+        _f("channel", _STR, doc="camera channel, e.g. CAM_FRONT"),
+        _f("annotation_token", _STR, doc="the projected 3D annotation"),
+        _f("instance_token", _STR, doc="the annotation's instance"),
+        _f("class_name", _STR, doc="class under the taxonomy"),
+        _f("x1_px", _F64, unit="px", frame="image", doc="left"),
+        _f("y1_px", _F64, unit="px", frame="image", doc="top"),
+        _f("x2_px", _F64, unit="px", frame="image", doc="right"),
+        _f("y2_px", _F64, unit="px", frame="image", doc="bottom"),
+        _f("depth_m", _F64, unit="m", frame="camera", doc="depth of the box centre"),
+        _f("visibility_level", _STR, nullable=True, doc="v0-40 / v40-60 / v60-80 / v80-100"),
+    ],
+    "3D GT projected into the camera images: one row per annotation x image",
+)
+
 TABLES: dict[str, pa.Schema] = {
     s.metadata[b"lt3d.table"].decode(): s
     for s in (
@@ -388,6 +407,7 @@ TABLES: dict[str, pa.Schema] = {
         BREAKDOWN_DISTANCE,
         BREAKDOWN_VISIBILITY,
         BREAKDOWN_SUPERCLASS,
+        GT_2D,
     )
 }
 

@@ -30,7 +30,7 @@ from lt3d.geometry.camera import (
     CameraBatch,
     ProjectionRule,
 )
-from lt3d.io.schemas import BOX_FIELDS, SCHEMA_VERSION
+from lt3d.io.schemas import BOX_FIELDS, schema_of
 from lt3d.io.store import Dataset
 from lt3d.taxonomy import load_taxonomy
 from lt3d.typing import NDArrayF64, NDArrayI64
@@ -43,37 +43,8 @@ _POSE = [
 ]
 
 
-def _f(
-    name: str, type_: pa.DataType, doc: str, *, nullable: bool = False, unit: str = ""
-) -> pa.Field:
-    meta = {"doc": doc}
-    if unit:
-        meta["unit"] = unit
-    return pa.field(name, type_, nullable=nullable, metadata=meta)
-
-
-#: Schema of the 2D GT table (one row per annotation x camera image it projects into).
-GT_2D = pa.schema(
-    [
-        _f("sample_token", pa.string(), "the annotation's sample"),
-        _f("sample_data_token", pa.string(), "the camera key frame (sensors.sample_data_token)"),
-        _f("channel", pa.string(), "camera channel, e.g. CAM_FRONT"),
-        _f("annotation_token", pa.string(), "the projected 3D annotation"),
-        _f("instance_token", pa.string(), "the annotation's instance"),
-        _f("class_name", pa.string(), "class under the taxonomy"),
-        _f("x1_px", pa.float64(), "left", unit="px"),
-        _f("y1_px", pa.float64(), "top", unit="px"),
-        _f("x2_px", pa.float64(), "right", unit="px"),
-        _f("y2_px", pa.float64(), "bottom", unit="px"),
-        _f("depth_m", pa.float64(), "depth of the box centre in the camera frame", unit="m"),
-        _f("visibility_level", pa.string(), "v0-40 / v40-60 / v60-80 / v80-100", nullable=True),
-    ],
-    metadata={
-        "lt3d.table": "gt_2d",
-        "lt3d.schema_version": str(SCHEMA_VERSION),
-        "lt3d.doc": "3D GT projected into the camera images: one row per annotation x image",
-    },
-)
+#: Schema of the 2D GT table (declared with the others in :mod:`lt3d.io.schemas`).
+GT_2D = schema_of("gt_2d")
 
 
 def _class_names(annotations: pa.Table, taxonomy: str) -> pa.Array:

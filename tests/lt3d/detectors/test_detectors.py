@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -107,3 +108,31 @@ def test_hog_reproduces_real_opencv_output(tmp_path: Path) -> None:
         assert g[0] == e[0] and g[1:5] == pytest.approx(e[1:5], abs=1e-9)
         assert g[5] == pytest.approx(e[5], abs=1e-6)
     assert set(t.column("class_name").to_pylist()) == {"adult"}
+
+
+def test_evaluate_2d_perfect_and_simulated(world: Path) -> None:
+    import pyarrow as pa
+
+    from lt3d.detections.cache import DetectionCache
+    from lt3d.metrics.eval2d import evaluate_2d
+    from lt3d.metrics.gt2d import split_gt_2d
+
+    ds = Store(world).open_dataset("w")
+    gt = split_gt_2d(ds, "mini_val")
+    perfect = pa.table({
+        "sample_data_token": gt.column("sample_data_token"),
+        "class_name": gt.column("class_name"),
+        "score": pa.array(np.linspace(0.9, 0.1, gt.num_rows)),
+        **{c: gt.column(c) for c in ("x1_px", "y1_px", "x2_px", "y2_px")},
+    })
+    res = evaluate_2d(ds, "mini_val", perfect)
+    assert res.map == pytest.approx(1.0) and res.map50 == pytest.approx(1.0)
+    entry = run_detector("sim-camera-2d", "w", "mini_val", world)
+    sim = evaluate_2d(ds, "mini_val", DetectionCache(world).open(entry.key))
+    assert 0.0 < sim.map < sim.map50 < 1.0  # boxes are jittered: AP drops at high IoU
+    runner = CliRunner()
+    out = world / "e2d.json"
+    r = runner.invoke(app, ["evaluate-2d", entry.key, "--dataset", "w", "--split", "mini_val",
+                            "--store", str(world), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert json.loads(out.read_text())["map"] == pytest.approx(sim.map)
