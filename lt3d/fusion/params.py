@@ -1,0 +1,285 @@
+"""Fusion presets: named parameter sets with provenance, stored as data (``presets/*.toml``).
+
+A preset file has top-level keys named as the fields of :class:`FusionParams` plus ``name``,
+``version``, ``description`` and ``provenance``; per-class tables (``tau_2d``, ``tau_3d``,
+``prior``, ``factor``) are TOML tables ``class = value``, and a class missing from a table takes
+the table's ``default_*`` value. Overrides (:func:`resolve_params`) use the same keys; a per-class
+override is merged key by key into the preset's table.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
+from functools import cache
+from importlib import resources
+from typing import Any, Literal
+
+from lt3d.errors import InputError, UnknownName
+from lt3d.taxonomy import load_taxonomy
+
+Method = Literal["late", "mmf", "identity"]
+Gate = Literal["none", "gt", "ge"]
+Objective = Literal["iou", "iou_minus_threshold"]
+Calibration = Literal["temperature", "linear"]
+Disagreement = Literal["relabel_calibrated", "relabel_raw"]
+NotProjected = Literal["keep", "unmatched"]
+Distance = Literal["bev", "3d"]
+
+_CHOICES: dict[str, tuple[str, ...]] = {
+    "method": ("late", "mmf", "identity"),
+    "lidar_score_gate": ("none", "gt", "ge"),
+    "camera_score_gate": ("none", "gt", "ge"),
+    "projection_rule": ("clip", "reference"),
+    "assignment_objective": ("iou", "iou_minus_threshold"),
+    "calibration": ("temperature", "linear"),
+    "disagreement": ("relabel_calibrated", "relabel_raw"),
+    "not_projected": ("keep", "unmatched"),
+    "mmf_distance": ("bev", "3d"),
+}
+_PER_CLASS = ("tau_2d", "tau_3d", "prior", "factor")
+_META = ("name", "version", "description", "provenance")
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Every parameter of the fusion methods (meaning of each: ``presets/mmlf.toml``).
+
+    Attributes:
+        name: preset name.
+        version: data version of the preset file.
+        description: one line for reports.
+        provenance: where the values come from.
+        method: ``late`` (MMLF-style 2D late fusion), ``mmf`` (3D filtering) or ``identity``.
+        taxonomy: taxonomy whose classes the per-class tables may name.
+        lidar_score_gate: ``none``, ``gt`` (keep ``score > t``) or ``ge`` (keep ``score >= t``);
+            LiDAR detections failing it are deleted.
+        lidar_score_threshold: the LiDAR gate's threshold.
+        camera_score_gate: the same for 2D detections (failing ones are ignored).
+        camera_score_threshold: the 2D gate's threshold.
+        projection_rule: ``clip`` or ``reference`` (:mod:`lt3d.geometry.camera`).
+        near_m: near plane of the ``clip`` rule.
+        min_depth_m: minimum corner depth of the ``reference`` rule.
+        truncate: truncate projected pixel coordinates toward zero.
+        hull: cut the projected points' convex hull to the image.
+        iou_threshold: a pair can match only if its IoU is strictly above this.
+        assignment_objective: per camera, maximise the sum over matched pairs of ``iou`` or of
+            ``iou_minus_threshold``.
+        class_aware_matching: only same-class pairs can match (so no relabelling).
+        calibration: ``temperature`` (``sigmoid(logit / tau)``) or ``linear`` (``factor * s2``,
+            the 3D score raw).
+        disagreement: on a class mismatch take the 2D class and the ``relabel_calibrated`` or
+            ``relabel_raw`` 2D score.
+        w: factor on the score of a projected but unmatched LiDAR detection.
+        not_projected: a box projecting into no camera ``keep``s its score or is treated as
+            ``unmatched`` (score times ``w``).
+        default_tau: temperature of classes missing from ``tau_2d`` / ``tau_3d``.
+        default_prior: prior of classes missing from ``prior``.
+        default_factor: linear factor of classes missing from ``factor``.
+        tau_2d: per-class temperature of the 2D scores.
+        tau_3d: per-class temperature of the LiDAR scores.
+        prior: per-class prior ``p(c)``.
+        factor: per-class linear factor on the 2D score (``linear`` calibration).
+        mmf_radius_m: MMF keeps a LiDAR detection with a same-class camera-3D detection at a
+            distance ``< mmf_radius_m``.
+        mmf_distance: ``bev`` (xy) or ``3d`` (xyz) centre distance.
+        mmf_classes: the classes MMF filters; others pass through.
+    """
+
+    name: str = "custom"
+    version: int = 1
+    description: str = ""
+    provenance: str = ""
+    method: Method = "late"
+    taxonomy: str = "nuscenes-lt3d"
+    lidar_score_gate: Gate = "none"
+    lidar_score_threshold: float = 0.0
+    camera_score_gate: Gate = "none"
+    camera_score_threshold: float = 0.0
+    projection_rule: Literal["clip", "reference"] = "clip"
+    near_m: float = 0.1
+    min_depth_m: float = 0.5
+    truncate: bool = False
+    hull: bool = False
+    iou_threshold: float = 0.5
+    assignment_objective: Objective = "iou"
+    class_aware_matching: bool = False
+    calibration: Calibration = "temperature"
+    disagreement: Disagreement = "relabel_calibrated"
+    w: float = 0.4
+    not_projected: NotProjected = "keep"
+    default_tau: float = 1.0
+    default_prior: float = 0.1
+    default_factor: float = 1.0
+    tau_2d: Mapping[str, float] = field(default_factory=dict)
+    tau_3d: Mapping[str, float] = field(default_factory=dict)
+    prior: Mapping[str, float] = field(default_factory=dict)
+    factor: Mapping[str, float] = field(default_factory=dict)
+    mmf_radius_m: float = 8.0
+    mmf_distance: Distance = "bev"
+    mmf_classes: tuple[str, ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        """All parameters, JSON-friendly (per-class tables sorted by class)."""
+        out: dict[str, Any] = {}
+        for k, v in asdict(self).items():
+            if isinstance(v, tuple):
+                out[k] = list(v)
+            elif isinstance(v, Mapping):
+                out[k] = {c: v[c] for c in sorted(v)}
+            else:
+                out[k] = v
+        return out
+
+    def config_hash(self) -> str:
+        """Stable hash of the parameters (canonical JSON, without name/description/provenance)."""
+        doc = {k: v for k, v in self.as_dict().items() if k not in _META}
+        text = json.dumps(doc, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def class_value(self, table: str, cls: str) -> float:
+        """The per-class value of ``table`` (``tau_2d``, ``tau_3d``, ``prior``, ``factor``)."""
+        values: Mapping[str, float] = getattr(self, table)
+        default = {
+            "tau_2d": self.default_tau,
+            "tau_3d": self.default_tau,
+            "prior": self.default_prior,
+            "factor": self.default_factor,
+        }[table]
+        return float(values.get(cls, default))
+
+
+def _bad(key: str, message: str, origin: str) -> InputError:
+    return InputError(message, file=origin, field=key)
+
+
+def _number(value: Any, key: str, origin: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _bad(key, f"expected a number, got {value!r}", origin)
+    x = float(value)
+    if not math.isfinite(x):
+        raise _bad(key, f"expected a finite number, got {value!r}", origin)
+    return x
+
+
+def _build(doc: Mapping[str, Any], origin: str) -> FusionParams:
+    known = {f.name: f for f in fields(FusionParams)}
+    kwargs: dict[str, Any] = {}
+    for key, value in doc.items():
+        if key not in known:
+            raise _bad(key, f"unknown fusion parameter; expected one of {sorted(known)}", origin)
+        default = known[key].default
+        if key in _PER_CLASS:
+            if not isinstance(value, Mapping):
+                raise _bad(key, f"expected a table class = value, got {value!r}", origin)
+            kwargs[key] = {str(c): _number(v, f"{key}.{c}", origin) for c, v in value.items()}
+        elif key == "mmf_classes":
+            if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+                raise _bad(key, f"expected a list of class names, got {value!r}", origin)
+            kwargs[key] = tuple(value)
+        elif key in _CHOICES:
+            if value not in _CHOICES[key]:
+                raise _bad(key, f"expected one of {list(_CHOICES[key])}, got {value!r}", origin)
+            kwargs[key] = value
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise _bad(key, f"expected true or false, got {value!r}", origin)
+            kwargs[key] = value
+        elif isinstance(default, int):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise _bad(key, f"expected an integer, got {value!r}", origin)
+            kwargs[key] = value
+        elif isinstance(default, float):
+            kwargs[key] = _number(value, key, origin)
+        else:
+            if not isinstance(value, str):
+                raise _bad(key, f"expected a string, got {value!r}", origin)
+            kwargs[key] = value
+    params = FusionParams(**kwargs)
+    _check(params, origin)
+    return params
+
+
+def _check(p: FusionParams, origin: str) -> None:
+    tax = load_taxonomy(p.taxonomy)
+    classes = set(tax.classes)
+    for table in _PER_CLASS:
+        for cls, v in getattr(p, table).items():
+            if cls not in classes:
+                raise _bad(f"{table}.{cls}", f"expected a class of {p.taxonomy}", origin)
+            if table in ("tau_2d", "tau_3d") and not v > 0:
+                raise _bad(f"{table}.{cls}", f"expected a temperature > 0, got {v}", origin)
+            if table == "prior" and not 0 < v < 1:
+                raise _bad(f"{table}.{cls}", f"expected a prior in (0, 1), got {v}", origin)
+    for cls in p.mmf_classes:
+        if cls not in classes:
+            raise _bad("mmf_classes", f"expected classes of {p.taxonomy}, got {cls!r}", origin)
+    if not p.default_tau > 0:
+        raise _bad("default_tau", f"expected > 0, got {p.default_tau}", origin)
+    if not 0 < p.default_prior < 1:
+        raise _bad("default_prior", f"expected in (0, 1), got {p.default_prior}", origin)
+    if not 0 <= p.iou_threshold < 1:
+        raise _bad("iou_threshold", f"expected in [0, 1), got {p.iou_threshold}", origin)
+    if not p.w >= 0:
+        raise _bad("w", f"expected >= 0, got {p.w}", origin)
+    if not p.mmf_radius_m > 0:
+        raise _bad("mmf_radius_m", f"expected > 0, got {p.mmf_radius_m}", origin)
+    if not p.near_m > 0:
+        raise _bad("near_m", f"expected > 0, got {p.near_m}", origin)
+    if not p.min_depth_m >= 0:
+        raise _bad("min_depth_m", f"expected >= 0, got {p.min_depth_m}", origin)
+
+
+def available_presets() -> tuple[str, ...]:
+    """Names of the shipped fusion presets."""
+    files = resources.files("lt3d.fusion").joinpath("presets").iterdir()
+    return tuple(sorted(f.name.removesuffix(".toml") for f in files if f.name.endswith(".toml")))
+
+
+@cache
+def load_preset(name: str) -> FusionParams:
+    """Load a shipped fusion preset by name (``mmlf``, ``mmlf-reference``, ``mmf``, ...).
+
+    Raises:
+        UnknownName: no preset of that name.
+    """
+    if name not in available_presets():
+        raise UnknownName(
+            f"unknown fusion method {name!r}; expected one of {list(available_presets())}"
+        )
+    origin = f"fusion preset {name}.toml"
+    text = resources.files("lt3d.fusion").joinpath("presets", f"{name}.toml").read_text()
+    params = _build(tomllib.loads(text), origin)
+    if params.name != name:
+        raise _bad("name", f"expected {name!r} (the file name), got {params.name!r}", origin)
+    return params
+
+
+def resolve_params(method: str, overrides: Mapping[str, Any] | None = None) -> FusionParams:
+    """A preset with overrides applied (per-class tables merged class by class).
+
+    Args:
+        method: the preset name.
+        overrides: parameter name -> value, e.g. ``{"w": 0.35, "factor": {"child": 3.0}}``.
+
+    Returns:
+        The parameters; ``name`` stays the preset's, and the config hash tells them apart.
+
+    Raises:
+        UnknownName: no preset of that name.
+        InputError: an unknown parameter or a bad value.
+    """
+    base = load_preset(method)
+    if not overrides:
+        return base
+    doc = {k: v for k, v in base.as_dict().items()}
+    for key, value in overrides.items():
+        if key in _PER_CLASS and isinstance(value, Mapping) and key in doc:
+            doc[key] = {**doc[key], **value}
+        else:
+            doc[key] = value
+    return replace(_build(doc, f"overrides of fusion preset {method}"), name=base.name)
