@@ -316,3 +316,28 @@ def evaluate_2d_cmd(
     console.print(f"mAP {res.map:.4f}  mAP50 {res.map50:.4f}")
     if out is not None:
         out.write_text(json.dumps(res.as_dict(), indent=2) + "\n")
+
+
+@app.command()
+def fuse(
+    method: Annotated[str, typer.Argument(help="mmlf, mmlf-reference, mmf, agreement-only, ...")],
+    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
+    split: Annotated[str, typer.Option(help="Split.")],
+    lidar: Annotated[str, typer.Option(help="Cache key of the LiDAR 3D detections.")],
+    camera: Annotated[
+        str | None, typer.Option(help="Cache key of the 2D (or, for mmf, camera 3D) detections.")
+    ] = None,
+    store: StoreOpt = None,
+    key_out: Annotated[Path | None, typer.Option(help="Write the fused key here.")] = None,
+) -> None:
+    """Fuse cached LiDAR detections with camera detections into a new cache entry."""
+    from lt3d.fusion.run import run_fuse
+
+    try:
+        entry = run_fuse(method, dataset, split, lidar, camera, store)
+    except (LT3DError, ValueError) as exc:
+        raise _fail(exc) from None
+    console.print(f"fused-{method}: {entry.status}, key {entry.key}, {entry.rows} rows")
+    if key_out is not None:
+        key_out.parent.mkdir(parents=True, exist_ok=True)
+        key_out.write_text(entry.key + "\n")

@@ -1,0 +1,74 @@
+"""The fusion stage: fuse cached detections scene by scene into a new cache entry."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from lt3d.detections.cache import CacheEntry, DetectionCache, DetectorSpec
+from lt3d.errors import InputError
+from lt3d.fusion.api import fuse
+from lt3d.fusion.params import resolve_params
+from lt3d.io.store import Store
+
+
+def run_fuse(
+    method: str,
+    dataset: str,
+    split: str,
+    lidar_key: str,
+    camera_key: str | None = None,
+    store: Store | str | Path | None = None,
+    *,
+    params: dict[str, Any] | None = None,
+) -> CacheEntry:
+    """Fuse the LiDAR entry ``lidar_key`` with the camera entry ``camera_key`` by ``method``.
+
+    ``camera_key`` holds 2D detections for the late-fusion methods and camera-3D detections for
+    ``mmf``. The result is a ``detections_3d`` cache entry whose key covers the method, its
+    resolved parameters and both input keys (so a changed input or parameter re-fuses, and an
+    unchanged one is ``cached``).
+    """
+    store = store if isinstance(store, Store) else Store(store)
+    ds = store.open_dataset(dataset)
+    cache = DetectionCache(store)
+    resolved = resolve_params(method, params)
+    lidar_entry = cache.get(lidar_key)
+    if lidar_entry.table != "detections_3d":
+        raise InputError(f"expected LiDAR 3D detections, got {lidar_entry.table}",
+                         record=lidar_key, field="lidar")
+    cam_entry = cache.get(camera_key) if camera_key else None
+    lidar = cache.open(lidar_entry.key)
+    camera = cache.open(cam_entry.key) if cam_entry else None
+    sensors = ds.read("sensors")
+    sensors = sensors.filter(pc.field("modality") == "camera")
+    spec = DetectorSpec(
+        name=f"fused-{method}",
+        version=str(resolved.version),
+        config={
+            "method": method,
+            "params": resolved.as_dict(),
+            "lidar": lidar_entry.key,
+            "camera": cam_entry.key if cam_entry else None,
+        },
+        taxonomy=lidar_entry.taxonomy,
+        kind="3d",
+        modality="lidar",
+    )
+
+    def compute(scene: str) -> pa.Table:
+        lid = lidar.filter(pc.field("scene_token") == scene)
+        cam = camera.filter(pc.field("scene_token") == scene) if camera is not None else None
+        samples = lid.column("sample_token").unique()
+        sens = sensors.filter(pc.field("sample_token").isin(samples))
+        cam2d = cam if cam_entry is not None and cam_entry.table == "detections_2d" else None
+        cam3d = cam if cam_entry is not None and cam_entry.table == "detections_3d" else None
+        result = fuse(method, lid, cam2d, cam3d, sens, params)
+        return result.detections
+
+    return cache.run(spec, ds, split, compute,
+                     notes={"method": method, "lidar": lidar_entry.key,
+                            "camera": cam_entry.key if cam_entry else None})
