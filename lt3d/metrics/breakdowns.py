@@ -28,8 +28,8 @@ def confusion(res: EvalResult, dist_th: float = 2.0) -> pa.Table:
     """
     tax = res.preset.tax
     names = res.preset.class_names
-    pred = res.pred.subset(res.pred_keep)
-    gt = res.gt.subset(res.gt_keep)
+    pred = res.pred
+    gt = res.gt
     n_samples = int(max(pred.sample.max(initial=-1), gt.sample.max(initial=-1)) + 1)
     gt_start = np.searchsorted(gt.sample, np.arange(n_samples), side="left").astype(np.int64)
     gt_end = np.searchsorted(gt.sample, np.arange(n_samples), side="right").astype(np.int64)

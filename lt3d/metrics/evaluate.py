@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from lt3d.metrics.arith import norm2_array
 from lt3d.metrics.boxes import EvalBoxes, points_in_boxes, yaw_of
@@ -94,8 +95,8 @@ class ClassThresholdResult:
 
     md: MetricData
     pred_rows: NDArrayI64  # rows of the filtered predictions, in processing order
-    status: NDArrayI64  # FP / TP / IGNORED per row of pred_rows
-    match: NDArrayI64  # GT row (TP) or the GT that made it ignored, else -1
+    status: npt.NDArray[np.int8]  # FP / TP / IGNORED per row of pred_rows
+    match: npt.NDArray[np.int32]  # GT row (TP) or the GT that made it ignored, else -1
 
 
 @dataclass
@@ -103,8 +104,8 @@ class EvalResult:
     """Everything an evaluation computed."""
 
     preset: EvalPreset
-    pred: EvalBoxes
-    gt: EvalBoxes
+    pred: EvalBoxes  # the predictions kept by the filters
+    gt: EvalBoxes  # the GT kept by the filters
     pred_keep: NDArrayBool
     gt_keep: NDArrayBool
     results: dict[tuple[str, float, int], ClassThresholdResult]
@@ -117,6 +118,7 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
     pred_keep = filter_boxes(pred_all, split.racks, preset)
     gt_keep = filter_boxes(split.gt, split.racks, preset)
     pred = pred_all.subset(pred_keep)
+    del pred_all  # the caller may hand over its only reference: free the unfiltered boxes
     gt = split.gt.subset(gt_keep)
     n_samples = len(split.sample_tokens)
     gt_start = np.searchsorted(gt.sample, np.arange(n_samples), side="left").astype(np.int64)
@@ -169,8 +171,11 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
                         errs,
                         pred.score[tp_p],
                     )
-                results[(c, d, lca)] = ClassThresholdResult(md, rows, status, match)
-    res = EvalResult(preset, pred_all, split.gt, pred_keep, gt_keep, results)
+                # Compact codes: status fits int8, GT rows int32 (the curves are computed above).
+                results[(c, d, lca)] = ClassThresholdResult(
+                    md, rows, status.astype(np.int8), match.astype(np.int32)
+                )
+    res = EvalResult(preset, pred, gt, pred_keep, gt_keep, results)
     res.summary = summarize(res)
     res.summary["eval_time"] = time.perf_counter() - t0
     return res

@@ -141,7 +141,9 @@ def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
     # Stream the annotations, keeping only the split's rows and the columns the evaluator uses.
     split_tokens = samples.column("sample_token")
     parts = []
-    for batch in iter_table(dataset.table_path("annotations"), "annotations", columns=_GT_COLUMNS):
+    for batch in iter_table(
+        dataset.table_path("annotations"), "annotations", columns=_GT_COLUMNS, batch_size=65536
+    ):
         pos = pc.index_in(batch.column("sample_token"), value_set=split_tokens)
         keep = pc.is_valid(pos)
         parts.append(batch.append_column("_sample", pos).filter(keep))
@@ -266,7 +268,9 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
         raw = read_submission_columns(path)
         if raw.meta is None or len(set(raw.sample_keys)) != len(raw.sample_keys):
             raise FastPathError("meta or duplicate keys: use the exact reader")
-        return _from_columns(raw, split, preset, path)
+        handover = [raw]
+        del raw
+        return _from_columns(handover, split, preset, path)
     except FastPathError:
         pass
     except OSError as exc:
@@ -382,7 +386,19 @@ def _codes(
     return (np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)), None
 
 
-def _from_columns(raw: RawSubmission, split: SplitGT, preset: EvalPreset, path: str) -> Submission:
+def _from_columns(
+    raw: RawSubmission | list[RawSubmission], split: SplitGT, preset: EvalPreset, path: str
+) -> Submission:
+    """Columns -> boxes.
+
+    Pass ``[raw]`` to hand over the only reference: the Arrow columns are then released one by
+    one as they are converted, which bounds the peak memory.
+    """
+    if isinstance(raw, list):
+        holder = raw.pop()
+        raw = RawSubmission(holder.meta, holder.has_results, holder.sample_keys,
+                            holder.box_sample, holder.boxes)
+        del holder
     index = _check_samples(raw.sample_keys, split, path)
     keys = raw.sample_keys
     n = raw.boxes.num_rows
@@ -403,11 +419,19 @@ def _from_columns(raw: RawSubmission, split: SplitGT, preset: EvalPreset, path: 
         return f"{keys[int(raw.box_sample[i])]}[{int(iis[i])}]"
 
     t = raw.boxes
+    object.__setattr__(raw, "boxes", None)  # our copy of the reference goes with ``t``
 
     def cols(*names: str) -> NDArrayF64:
-        return np.column_stack(
-            [np.asarray(t.column(c).to_numpy(), dtype=np.float64) for c in names]
-        ).reshape(n, len(names))
+        nonlocal t
+        out = np.empty((n, len(names)))
+        for j, c in enumerate(names):
+            offset = 0
+            for chunk in t.column(c).chunks:
+                m = len(chunk)
+                out[offset : offset + m, j] = chunk.to_numpy(zero_copy_only=False)
+                offset += m
+        t = t.drop_columns(list(names))  # free the converted Arrow buffers
+        return out
 
     arrays = {
         "translation": cols("tx", "ty", "tz"),

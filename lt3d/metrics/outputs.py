@@ -41,8 +41,8 @@ def eval_tables(res: EvalResult, split: SplitGT) -> tuple[pa.Table, pa.Table]:
     preset = res.preset
     names = preset.class_names
     keep_g = np.nonzero(res.gt_keep)[0]
-    pred = res.pred.subset(res.pred_keep)
-    gt = res.gt.subset(res.gt_keep)
+    pred = res.pred
+    gt = res.gt
     n, m = len(pred), len(gt)
     tokens = np.array(split.sample_tokens, dtype=object)
     gt_tokens = np.array(split.gt_tokens, dtype=object)[keep_g] if m else np.zeros(0, object)

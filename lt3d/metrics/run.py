@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import pyarrow as pa
+
 from lt3d.errors import InputError
 from lt3d.io.store import Store
 from lt3d.metrics.evaluate import EvalResult, evaluate_boxes
@@ -32,6 +34,9 @@ def run_evaluate(
     p = load_preset(preset)
     t0 = time.perf_counter()
     gt = load_split_gt(ds, split, p)
+    # Arrow's allocator keeps freed memory for reuse; hand it back between the big phases.
+    pool = pa.default_memory_pool()
+    pool.release_unused()
     from lt3d.detections.cache import DetectionCache
 
     cache = DetectionCache(store)
@@ -44,9 +49,13 @@ def run_evaluate(
                              record=str(submission), field="key")
         sub = boxes_from_detections(cache.open(str(submission)), gt, p, entry.taxonomy,
                                     f"detections cache entry {entry.key}")
-    res = evaluate_boxes(sub.boxes, gt, p)
+    pool.release_unused()
+    meta = sub.meta
+    handover = [sub.boxes]
+    del sub  # evaluate_boxes then holds the only reference and frees what it filters out
+    res = evaluate_boxes(handover.pop(), gt, p)
     res.summary["eval_time"] = time.perf_counter() - t0
-    res.summary["meta"] = sub.meta
+    res.summary["meta"] = meta
     res.summary["dataset"] = {"name": ds.name, "fingerprint": ds.fingerprint, "split": split}
     if out_dir is not None:
         write_evaluation(res, gt, out_dir, breakdowns)
