@@ -168,6 +168,19 @@ def iter_table(
     yield from pq.ParquetFile(path).iter_batches(batch_size=batch_size, columns=columns)
 
 
+def read_columns(
+    path: str | Path, name: str, columns: list[str], *, dictionary: list[str] | None = None
+) -> pa.Table:
+    """Read some columns of a table, checking its schema version first.
+
+    ``dictionary`` names string columns to read dictionary-encoded (much faster for columns with
+    few distinct values, such as tokens repeated over many rows or class names).
+    """
+    path = Path(path)
+    _check_file(path, name)
+    return pq.read_table(path, columns=columns, read_dictionary=dictionary or None)
+
+
 def read_table(
     path: str | Path, name: str, *, columns: list[str] | None = None, filters: object = None
 ) -> pa.Table:

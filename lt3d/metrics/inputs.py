@@ -10,16 +10,17 @@ accepted with the same numbers: integer scores, NaN velocities, exactly 500 boxe
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from lt3d.errors import InputError
-from lt3d.io.parquet import iter_table
+from lt3d.io.parquet import read_columns
 from lt3d.io.store import Dataset
 from lt3d.metrics.boxes import EvalBoxes, ego_distance
 from lt3d.metrics.fastjson import FastPathError, RawSubmission, read_submission_columns
@@ -43,9 +44,42 @@ class SplitGT:
     sample_tokens: list[str]
     ego_xyz: NDArrayF64
     gt: EvalBoxes
-    gt_tokens: list[str]
+    gt_tokens: Sequence[str]
     gt_visibility: list[str | None]
     racks: EvalBoxes
+
+
+class LazyTokens(Sequence[str]):
+    """The annotation tokens of some rows of an annotations file, read on first use."""
+
+    def __init__(self, path: Path, rows: NDArrayI64) -> None:
+        self._path = path
+        self._rows = rows
+        self._tokens: list[str] | None = None
+
+    def _load(self) -> list[str]:
+        if self._tokens is None:
+            col = read_columns(self._path, "annotations", ["annotation_token"])
+            self._tokens = col.column("annotation_token").take(pa.array(self._rows)).to_pylist()
+        return self._tokens
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    @overload
+    def __getitem__(self, i: int) -> str: ...
+    @overload
+    def __getitem__(self, i: slice) -> list[str]: ...
+    def __getitem__(self, i: int | slice) -> str | list[str]:
+        return self._load()[i]
+
+
+def _dictionary_positions(chunk: pa.Array, values: pa.ChunkedArray | pa.Array) -> NDArrayI64:
+    """Per row of a dictionary-encoded string chunk: its position in ``values``, -1 if absent."""
+    pos = pc.index_in(chunk.dictionary, value_set=values).fill_null(-1)
+    table = np.append(pos.to_numpy(zero_copy_only=False).astype(np.int64), -1)
+    idx = chunk.indices.fill_null(len(chunk.dictionary)).to_numpy(zero_copy_only=False)
+    return np.asarray(table[idx], dtype=np.int64)
 
 
 def _empty_boxes() -> EvalBoxes:
@@ -94,13 +128,6 @@ _GT_COLUMNS = [
 ]
 
 
-def _gt_schema(dataset: Dataset) -> pa.Schema:
-    from lt3d.io.schemas import schema_of
-
-    s = schema_of("annotations")
-    return pa.schema([s.field(c) for c in _GT_COLUMNS]).append(pa.field("_sample", pa.int32()))
-
-
 def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
     """GT of a split as the devkit's ``load_gt`` builds it.
 
@@ -138,39 +165,56 @@ def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
             field="lidar_token",
         )
     class_col = f"class_{preset.taxonomy.replace('-', '_')}"
-    # Stream the annotations, keeping only the split's rows and the columns the evaluator uses.
+    # Read the columns the evaluator uses (strings with few distinct values dictionary-encoded),
+    # keep the split's rows; the unique annotation tokens are read later, only if needed.
+    path = dataset.table_path("annotations")
+    cheap = [c for c in _GT_COLUMNS if c not in ("annotation_token", "attribute_names")]
+    dict_cols = ["sample_token", "raw_category", "class_nuscenes_lt3d",
+                 "class_nuscenes_detection", "visibility_level", "attribute_name"]
+    table = read_columns(path, "annotations", cheap, dictionary=dict_cols)
     split_tokens = samples.column("sample_token")
-    parts = []
-    for batch in iter_table(
-        dataset.table_path("annotations"), "annotations", columns=_GT_COLUMNS, batch_size=65536
-    ):
-        pos = pc.index_in(batch.column("sample_token"), value_set=split_tokens)
-        keep = pc.is_valid(pos)
-        parts.append(batch.append_column("_sample", pos).filter(keep))
-    ann = pa.Table.from_batches(parts) if parts else None
-    if ann is None or ann.num_rows == 0:
-        ann = pa.Table.from_batches([], schema=_gt_schema(dataset))
+    sample_of_row = np.concatenate([
+        _dictionary_positions(chunk, split_tokens)
+        for chunk in table.column("sample_token").chunks
+    ]) if table.num_rows else np.zeros(0, dtype=np.int64)
+    file_rows = np.nonzero(sample_of_row >= 0)[0]
+    ann = table.take(pa.array(file_rows))
+    del table
+    ann = pa.table({
+        c: (ann.column(c).cast(pa.string()) if c in dict_cols else ann.column(c))
+        for c in cheap
+    })
+    ann = ann.append_column("_sample", pa.array(sample_of_row[file_rows]))
+    ann = ann.append_column("_row", pa.array(file_rows))
     racks = ann.filter(pc.equal(ann.column("raw_category"), preset.bike_rack_category))
     gt = ann.filter(pc.is_valid(ann.column(class_col)))
     # Sample order, then table order (the annotations table is in table order).
     order = np.lexsort((gt.column("table_index").to_numpy(), gt.column("_sample").to_numpy()))
     gt = gt.take(order)
-    n_attr = pc.list_value_length(gt.column("attribute_names")).to_numpy(zero_copy_only=False)
-    if (n_attr > 1).any():
-        i = int(np.nonzero(n_attr > 1)[0][0])
-        raise InputError(
-            "GT annotation has more than one attribute",
-            file=str(dataset.table_path("annotations")),
-            record=gt.column("annotation_token")[i].as_py(),
-            field="attribute_names",
+    gt_rows = gt.column("_row").to_numpy()
+    if (dataset.manifest.get("warnings") or {}).get("annotations_with_several_attributes"):
+        names = read_columns(path, "annotations", ["attribute_names"]).column("attribute_names")
+        n_attr = pc.list_value_length(names.take(pa.array(gt_rows))).to_numpy(
+            zero_copy_only=False
         )
+        if (n_attr > 1).any():
+            i = int(np.nonzero(n_attr > 1)[0][0])
+            token = read_columns(path, "annotations", ["annotation_token"]).column(
+                "annotation_token"
+            )[int(gt_rows[i])].as_py()
+            raise InputError(
+                "GT annotation has more than one attribute",
+                file=str(path),
+                record=token,
+                field="attribute_names",
+            )
     classes = list(preset.class_names)
     attrs = list(preset.attributes)
     return SplitGT(
         sample_tokens=tokens,
         ego_xyz=ego,
         gt=_boxes_from_table(gt, class_col, classes, attrs, ego),
-        gt_tokens=gt.column("annotation_token").to_pylist(),
+        gt_tokens=LazyTokens(path, gt_rows),
         gt_visibility=gt.column("visibility_level").to_pylist(),
         racks=_boxes_from_table(racks, None, classes, attrs, ego),
     )

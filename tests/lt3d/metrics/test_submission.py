@@ -161,3 +161,31 @@ def test_malformed_file(tmp_path: Path, mini: tuple[Path, list[str]]) -> None:
         run_evaluate(p, "mini", "mini_val", "nuscenes", None, store)
     with pytest.raises(InputError, match="cannot read submission"):
         run_evaluate(tmp_path / "nope.json", "mini", "mini_val", "nuscenes", None, store)
+
+
+def test_gt_tokens_and_several_attributes(
+    tmp_path: Path, mini: tuple[Path, list[str]], nusc_tables: Callable[[], Tables]
+) -> None:
+    import pyarrow.parquet as pq
+
+    store, samples = mini
+    run_evaluate(_write(tmp_path / "s.json", _sub(samples)), "mini", "mini_val", "nuscenes",
+                 tmp_path / "out", store)
+    ds = Store(store).open_dataset("mini")
+    ann = ds.read("annotations").to_pylist()
+    expected = [a["annotation_token"] for a in ann if a["sample_token"] in set(samples)
+                and a["class_nuscenes_detection"] is not None]
+    got = pq.read_table(tmp_path / "out" / "eval_gt.parquet").column("annotation_token")
+    assert sorted(got.to_pylist()) == sorted(expected)
+    # A GT annotation with two attributes is refused, naming it (the devkit raises too).
+    tables = nusc_tables()
+    tables["sample_annotation"][5]["attribute_tokens"] = [  # a car of mini_val
+        tables["attribute"][0]["token"], tables["attribute"][1]["token"]]
+    root = tmp_path / "src2" / "v1.0-mini"
+    root.mkdir(parents=True)
+    for name, rows in tables.items():
+        (root / f"{name}.json").write_text(json.dumps(rows))
+    ingest_nuscenes(tmp_path / "src2", "v1.0-mini", tmp_path / "st2", name="two")
+    with pytest.raises(InputError, match="more than one attribute") as exc:
+        load_split_gt(Store(tmp_path / "st2").open_dataset("two"), "mini_val", PRESET)
+    assert exc.value.record == tables["sample_annotation"][5]["token"]
