@@ -24,6 +24,7 @@ def run_fuse(
     store: Store | str | Path | None = None,
     *,
     params: dict[str, Any] | None = None,
+    calibration: str | None = None,
 ) -> CacheEntry:
     """Fuse the LiDAR entry ``lidar_key`` with the camera entry ``camera_key`` by ``method``.
 
@@ -31,10 +32,28 @@ def run_fuse(
     ``mmf``. The result is a ``detections_3d`` cache entry whose key covers the method, its
     resolved parameters and both input keys (so a changed input or parameter re-fuses, and an
     unchanged one is ``cached``).
+
+    ``calibration`` names a calibration artifact (:func:`lt3d.fusion.calibrate.calibrate`, by key
+    or JSON path) of ``method``: its parameters are applied first, then ``params`` on top
+    (per-class tables merged class by class).
     """
     store = store if isinstance(store, Store) else Store(store)
     ds = store.open_dataset(dataset)
     cache = DetectionCache(store)
+    calibration_key = None
+    if calibration is not None:
+        from lt3d.fusion.calibrate import load_calibration
+
+        cal = load_calibration(calibration, store)
+        if cal.method != method:
+            raise InputError(f"expected a calibration of {method!r}, got one of {cal.method!r}",
+                             record=cal.key, field="calibration")
+        merged: dict[str, Any] = cal.params
+        for k, v in (params or {}).items():
+            merged[k] = {**merged[k], **v} if isinstance(v, dict) and isinstance(
+                merged.get(k), dict) else v
+        params = merged
+        calibration_key = cal.key
     resolved = resolve_params(method, params)
     lidar_entry = cache.get(lidar_key)
     if lidar_entry.table != "detections_3d":
@@ -71,4 +90,5 @@ def run_fuse(
 
     return cache.run(spec, ds, split, compute,
                      notes={"method": method, "lidar": lidar_entry.key,
-                            "camera": cam_entry.key if cam_entry else None})
+                            "camera": cam_entry.key if cam_entry else None,
+                            **({"calibration": calibration_key} if calibration_key else {})})

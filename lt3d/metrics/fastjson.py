@@ -545,16 +545,16 @@ def read_submission_columns(path: str | Path) -> RawSubmission:
     out_len = 0
 
     pending: list[tuple[Future[pa.Table], NDArrayI64, int]] = []
-    pool = ThreadPoolExecutor(max_workers=1)
+    pool = ThreadPoolExecutor(max_workers=2)
 
     def flush() -> None:
         # Hand the compact box lines to the worker (CSV transcoding and Arrow parsing); the
-        # scan goes on meanwhile. At most two buffers wait, which bounds the memory.
+        # scan goes on meanwhile (two workers). At most three buffers wait: bounded memory.
         nonlocal out_len
         nb = int(st[_NBOX])
         if out_len == 0 and nb == 0:
             return
-        while len(pending) - len(tables) >= 2:
+        while len(pending) - len(tables) >= 3:
             fut, _, _ = pending[len(tables)]
             tables.append(fut.result())
         keys_of_boxes = box_key[:nb].copy()
