@@ -42,7 +42,7 @@ BOX_SCHEMA = pa.schema(
     ]
 )
 
-_BLOCK = 1 << 24  # 16 MiB of input per read
+_BLOCK = 1 << 23  # 8 MiB of input per read
 _FLUSH = 1 << 23  # parse the NDJSON buffer once it holds 8 MiB
 
 # State vector indices.
@@ -549,12 +549,12 @@ def read_submission_columns(path: str | Path) -> RawSubmission:
 
     def flush() -> None:
         # Hand the compact box lines to the worker (CSV transcoding and Arrow parsing); the
-        # scan goes on meanwhile (two workers). At most three buffers wait: bounded memory.
+        # scan goes on meanwhile (two workers). At most two buffers wait: bounded memory.
         nonlocal out_len
         nb = int(st[_NBOX])
         if out_len == 0 and nb == 0:
             return
-        while len(pending) - len(tables) >= 3:
+        while len(pending) - len(tables) >= 2:
             fut, _, _ = pending[len(tables)]
             tables.append(fut.result())
         keys_of_boxes = box_key[:nb].copy()
