@@ -9,16 +9,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from lt3d.errors import InputError, UnknownName
-from lt3d.io.store import Dataset
+from lt3d.io.store import Dataset, in_split
 from lt3d.taxonomy import load_taxonomy
-
-
-def _in_split(splits_col: Any, split: str) -> Any:
-    flat_hit = pc.equal(pc.list_flatten(splits_col), split).to_numpy(zero_copy_only=False)
-    parents = pc.list_parent_indices(splits_col).to_numpy()
-    mask = np.zeros(len(splits_col), dtype=bool)
-    mask[parents[flat_hit]] = True
-    return pa.array(mask)
 
 
 def split_scenes(dataset: Dataset, split: str) -> list[str]:
@@ -29,7 +21,7 @@ def split_scenes(dataset: Dataset, split: str) -> list[str]:
     """
     scenes = dataset.read("scenes", columns=["scene_token", "splits"])
     tokens: list[str] = (
-        scenes.filter(_in_split(scenes.column("splits"), split)).column("scene_token").to_pylist()
+        scenes.filter(in_split(scenes.column("splits"), split)).column("scene_token").to_pylist()
     )
     if not tokens:
         raise InputError(
@@ -48,13 +40,13 @@ def dataset_samples(dataset: Dataset, split: str | None = None) -> pa.Table:
         ``in_split`` (whether the sample is in ``split``; all false without one).
     """
     t = dataset.read("samples", columns=["sample_token", "scene_token", "sample_index", "splits"])
-    in_split = (
-        _in_split(t.column("splits"), split)
+    mask = (
+        in_split(t.column("splits"), split)
         if split is not None
         else pa.array(np.zeros(t.num_rows, dtype=bool))
     )
     return t.select(["sample_token", "scene_token", "sample_index"]).append_column(
-        "in_split", in_split
+        "in_split", mask
     )
 
 

@@ -20,13 +20,24 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from lt3d.errors import InputError, UnknownName
 from lt3d.io.parquet import read_table
 
 DATASET_TABLES = ("scenes", "samples", "sensors", "sweeps", "annotations")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+def in_split(splits: pa.ChunkedArray | pa.Array, split: str) -> pa.BooleanArray:
+    """Per row of a ``splits`` list column (scenes or samples): whether ``split`` is in it."""
+    flat_hit = pc.equal(pc.list_flatten(splits), split).to_numpy(zero_copy_only=False)
+    parents = pc.list_parent_indices(splits).to_numpy()
+    mask = np.zeros(len(splits), dtype=bool)
+    mask[parents[flat_hit]] = True
+    return pa.array(mask)
 
 
 def default_root() -> Path:

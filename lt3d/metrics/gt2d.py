@@ -31,7 +31,7 @@ from lt3d.geometry.camera import (
     ProjectionRule,
 )
 from lt3d.io.schemas import BOX_FIELDS, schema_of
-from lt3d.io.store import Dataset
+from lt3d.io.store import Dataset, in_split
 from lt3d.taxonomy import load_taxonomy
 from lt3d.typing import NDArrayF64, NDArrayI64
 
@@ -202,12 +202,7 @@ def split_gt_2d(
         InputError: no sample of the dataset is in the split.
     """
     samples = dataset.read("samples", columns=["sample_token", "splits"])
-    splits_col = samples.column("splits")
-    hit = pc.equal(pc.list_flatten(splits_col), split).to_numpy(zero_copy_only=False)
-    parents = pc.list_parent_indices(splits_col).to_numpy()
-    in_split = np.zeros(samples.num_rows, dtype=bool)
-    in_split[parents[hit]] = True
-    tokens = samples.column("sample_token").filter(pa.array(in_split))
+    tokens = samples.column("sample_token").filter(in_split(samples.column("splits"), split))
     if len(tokens) == 0:
         raise InputError(
             f"no sample of dataset {dataset.name!r} is in split {split!r}",

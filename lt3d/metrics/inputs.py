@@ -21,7 +21,7 @@ import pyarrow.compute as pc
 
 from lt3d.errors import InputError
 from lt3d.io.parquet import read_columns
-from lt3d.io.store import Dataset
+from lt3d.io.store import Dataset, in_split
 from lt3d.metrics.boxes import EvalBoxes, ego_distance
 from lt3d.metrics.fastjson import FastPathError, RawSubmission, read_submission_columns
 from lt3d.metrics.presets import EvalPreset
@@ -140,12 +140,7 @@ def load_split_gt(dataset: Dataset, split: str, preset: EvalPreset) -> SplitGT:
             a GT annotation has more than one attribute.
     """
     samples = dataset.read("samples")
-    splits_col = samples.column("splits")
-    flat_hit = pc.equal(pc.list_flatten(splits_col), split).to_numpy(zero_copy_only=False)
-    parents = pc.list_parent_indices(splits_col).to_numpy()
-    in_split = np.zeros(samples.num_rows, dtype=bool)
-    in_split[parents[flat_hit]] = True
-    samples = samples.filter(pa.array(in_split))
+    samples = samples.filter(in_split(samples.column("splits"), split))
     if samples.num_rows == 0:
         raise InputError(
             f"no sample of dataset {dataset.name!r} is in split {split!r}",
