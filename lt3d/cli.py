@@ -33,6 +33,16 @@ def _mount_detections() -> None:
 
 _mount_detections()
 
+
+def _mount_fusion() -> None:
+    from lt3d.fusion import cli as fusion_cli
+
+    app.command("calibrate")(fusion_cli.calibrate)
+    app.command("ablate")(fusion_cli.ablate)
+
+
+_mount_fusion()
+
 console = Console()
 err_console = Console(stderr=True)
 

@@ -1,0 +1,105 @@
+"""Commands ``calibrate`` and ``ablate`` (a Typer app; the main CLI mounts its commands)."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from lt3d.errors import LT3DError
+
+app = typer.Typer(help="Fusion calibration and ablation.", no_args_is_help=True,
+                  pretty_exceptions_enable=False)
+console = Console()
+err_console = Console(stderr=True)
+
+StoreOpt = Annotated[
+    Path | None,
+    typer.Option("--store", help="Store root (default: $LT3D_STORE, else ./data)."),
+]
+
+
+def _fail(exc: Exception) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    return typer.Exit(code=2)
+
+
+def _grid(path: Path | None) -> dict[str, Any] | None:
+    if path is None:
+        return None
+    try:
+        return tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise LT3DError(f"{path}: cannot read the grid: {exc}") from None
+
+
+@app.command()
+def calibrate(
+    method: Annotated[str, typer.Argument(help="mmlf, agreement-only or mmlf-reference.")],
+    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
+    split: Annotated[str, typer.Option(help="The split tuned on (and evaluated).")],
+    lidar: Annotated[str, typer.Option(help="Cache key of the LiDAR 3D detections.")],
+    camera: Annotated[str, typer.Option(help="Cache key of the 2D detections.")],
+    train_split: Annotated[
+        str, typer.Option(help="Split whose annotation counts order the classes.")
+    ] = "mini_train",
+    grid: Annotated[
+        Path | None, typer.Option(help="TOML grid (keys as lt3d/fusion/data/calibration.toml).")
+    ] = None,
+    store: StoreOpt = None,
+    key_out: Annotated[Path | None, typer.Option(help="Write the artifact's key here.")] = None,
+) -> None:
+    """Tune a late-fusion method's per-class parameters greedily on a split."""
+    from lt3d.fusion.calibrate import calibrate as run_calibrate
+
+    try:
+        res = run_calibrate(method, dataset, split, lidar, camera, store, grid=_grid(grid),
+                            train_split=train_split)
+    except (LT3DError, ValueError) as exc:
+        raise _fail(exc) from None
+    a = res.artifact
+    console.print(f"calibration {res.key}: {res.status} ({a['candidates']} candidates, "
+                  f"{a['runtime_s']:.1f} s), {'accepted' if a['accepted'] else 'rejected'}")
+    before, after = res.before, res.after
+    for g in ("All", "Many", "Medium", "Few"):
+        console.print(f"  {g:<6} mAP {100 * before[g]:.2f} -> {100 * after[g]:.2f}")
+    console.print(json.dumps(res.params, sort_keys=True), soft_wrap=True, highlight=False)
+    console.print(f"artifact {res.path}", soft_wrap=True, highlight=False)
+    if key_out is not None:
+        key_out.parent.mkdir(parents=True, exist_ok=True)
+        key_out.write_text(res.key + "\n")
+
+
+@app.command()
+def ablate(
+    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
+    split: Annotated[str, typer.Option(help="The split evaluated (and tuned on).")],
+    lidar: Annotated[str, typer.Option(help="Cache key of the LiDAR 3D detections.")],
+    camera_2d: Annotated[str, typer.Option(help="Cache key of the 2D detections.")],
+    camera_3d: Annotated[str, typer.Option(help="Cache key of the camera 3D detections.")],
+    train_split: Annotated[
+        str, typer.Option(help="Split whose annotation counts order the classes.")
+    ] = "mini_train",
+    grid: Annotated[
+        Path | None, typer.Option(help="TOML grid of the mmlf calibration (temperature keys).")
+    ] = None,
+    store: StoreOpt = None,
+    out: Annotated[Path | None, typer.Option(help="Write the rows as JSON here.")] = None,
+) -> None:
+    """The ablation of each fusion step: LiDAR, MMF, MMLF, calibration, probabilistic fusion."""
+    from lt3d.fusion.ablate import ablate as run_ablate
+    from lt3d.fusion.ablate import format_table
+
+    try:
+        rows = run_ablate(dataset, split, lidar, camera_2d, camera_3d, store,
+                          train_split=train_split, grid=_grid(grid))
+    except (LT3DError, ValueError) as exc:
+        raise _fail(exc) from None
+    console.print(format_table(rows), soft_wrap=True, highlight=False)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps([r.as_dict() for r in rows], indent=2) + "\n")
