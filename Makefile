@@ -19,6 +19,9 @@ demo: $(STAMP)
 	$(BIN)/lt3d info synth --store $(STORE)
 	$(BIN)/lt3d detect sim-lidar --dataset synth --split mini_val --store $(STORE) --key-out $(STORE)/keys/sim-lidar
 	$(BIN)/lt3d evaluate "$$(cat $(STORE)/keys/sim-lidar)" --dataset synth --split mini_val --preset lt3d --out $(STORE)/eval/sim-lidar --store $(STORE)
+	$(BIN)/lt3d detect sim-camera-2d --dataset synth --split mini_val --store $(STORE) --key-out $(STORE)/keys/sim-camera-2d
+	$(BIN)/lt3d detect sim-camera-3d --dataset synth --split mini_val --store $(STORE) --key-out $(STORE)/keys/sim-camera-3d
+	$(BIN)/lt3d ablate --dataset synth --split mini_val --store $(STORE) --lidar "$$(cat $(STORE)/keys/sim-lidar)" --camera-2d "$$(cat $(STORE)/keys/sim-camera-2d)" --camera-3d "$$(cat $(STORE)/keys/sim-camera-3d)"
 
 lint: $(STAMP)
 	$(BIN)/ruff check lt3d tests bench scripts
