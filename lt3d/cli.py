@@ -351,3 +351,30 @@ def fuse(
     if key_out is not None:
         key_out.parent.mkdir(parents=True, exist_ok=True)
         key_out.write_text(entry.key + "\n")
+
+
+@app.command("noise-study")
+def noise_study_cmd(
+    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
+    split: Annotated[str, typer.Option(help="Split.")],
+    lidar: Annotated[str, typer.Option(help="Cache key of the LiDAR detections.")],
+    camera: Annotated[str, typer.Option(help="Cache key of the 2D detections.")],
+    method: Annotated[str, typer.Option(help="Late-fusion method.")] = "mmlf",
+    seed: Annotated[int, typer.Option(help="Seed of the calibration errors.")] = 0,
+    store: StoreOpt = None,
+) -> None:
+    """Late-fusion mAP under camera calibration noise (translation, yaw/pitch/roll)."""
+    from lt3d.fusion.noise import noise_study
+
+    try:
+        rows = noise_study(dataset, split, lidar, camera, store, method=method, seed=seed)
+    except (LT3DError, ValueError) as exc:
+        raise _fail(exc) from None
+    t = Table(title=f"{method} under calibration noise ({dataset}/{split}, seed {seed})")
+    for c in ("translation sigma", "rotation sigma", "All", "Many", "Medium", "Few", "NDS"):
+        t.add_column(c, justify="right")
+    for r in rows:
+        t.add_row(f"{r.translation_sigma_m:.2f} m", f"{r.rotation_sigma_deg:.0f} deg",
+                  *(f"{100 * r.groups[g]:.1f}" for g in ("All", "Many", "Medium", "Few")),
+                  f"{100 * r.nd_score:.1f}")
+    console.print(t)
