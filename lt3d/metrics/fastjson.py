@@ -4,14 +4,15 @@ A submission is one JSON object ``{"meta": {...}, "results": {sample_token: [box
 can be hundreds of MB. Parsing it into Python objects costs seconds and GBs; this reader instead
 
 1. streams the file in blocks through a small compiled state machine (numba) that finds the
-   ``results`` mapping, its keys, and each box object, and copies the box objects as one line
-   each into an NDJSON buffer (newlines outside strings become spaces; the non-standard ``NaN``
-   literal that Python's json writes becomes ``null``);
-2. parses each NDJSON buffer with Arrow's multi-threaded JSON reader into columns.
+   ``results`` mapping, its keys, and each box object, and copies the box objects as one compact
+   line each (whitespace outside strings dropped; the non-standard ``NaN`` literal that Python's
+   json writes becomes ``null``);
+2. on two worker threads, transcodes those lines to CSV rows of fixed columns
+   (:data:`CSV_COLUMNS`, another compiled pass) and parses them with Arrow's CSV reader.
 
 Float parsing is Arrow's (correctly rounded), so values are bit-identical to Python's ``json``.
-Anything the fast path cannot vouch for (malformed JSON, a type Arrow refuses) is re-read with
-Python's ``json`` to give the exact error, or to convert the values the slow way.
+Anything the fast path cannot vouch for (malformed JSON, a missing field, a string score, a type
+Arrow refuses) is re-read with Python's ``json`` to give the exact error or the devkit's value.
 """
 
 from __future__ import annotations
@@ -25,22 +26,9 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.json as pj
 from numba import njit
 
 from lt3d.typing import NDArrayI64
-
-BOX_SCHEMA = pa.schema(
-    [
-        ("translation", pa.list_(pa.float64())),
-        ("size", pa.list_(pa.float64())),
-        ("rotation", pa.list_(pa.float64())),
-        ("velocity", pa.list_(pa.float64())),
-        ("detection_name", pa.string()),
-        ("detection_score", pa.float64()),
-        ("attribute_name", pa.string()),
-    ]
-)
 
 _BLOCK = 1 << 23  # 8 MiB of input per read
 _FLUSH = 1 << 23  # parse the NDJSON buffer once it holds 8 MiB
@@ -485,20 +473,6 @@ def _parse_csv(data: bytes) -> pa.Table:
         )
     except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
         raise FastPathError(str(exc)) from None
-
-
-def _parse_ndjson(data: bytes) -> pa.Table:
-    try:
-        t = pj.read_json(
-            io.BytesIO(data),
-            read_options=pj.ReadOptions(block_size=1 << 23),
-            parse_options=pj.ParseOptions(
-                explicit_schema=BOX_SCHEMA, unexpected_field_behavior="ignore"
-            ),
-        )
-    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
-        raise FastPathError(str(exc)) from None
-    return t.select(BOX_SCHEMA.names)
 
 
 @dataclass(frozen=True)

@@ -317,6 +317,39 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
     return _load_slow(path, split, preset)
 
 
+def _prediction_boxes(
+    sample: NDArrayI64,
+    index_in_sample: NDArrayI64,
+    cls: NDArrayI64,
+    score: NDArrayF64,
+    xyz: NDArrayF64,
+    wlh: NDArrayF64,
+    quat: NDArrayF64,
+    vel: NDArrayF64,
+    attr: NDArrayI64,
+    split: SplitGT,
+    origin: str,
+) -> EvalBoxes:
+    """Predictions as EvalBoxes (concatenation order), their values checked."""
+    n = len(sample)
+    boxes = EvalBoxes(
+        sample=sample,
+        order=np.arange(n, dtype=np.int64),
+        index_in_sample=index_in_sample,
+        cls=cls,
+        score=score,
+        xyz=xyz,
+        wlh=wlh,
+        quat=quat,
+        vel=vel,
+        attr=attr,
+        num_pts=np.full(n, -1, dtype=np.int64),
+        ego_dist=ego_distance(xyz, split.ego_xyz[sample]) if n else np.zeros(0),
+    )
+    _check_values(boxes, split, origin)
+    return boxes
+
+
 def boxes_from_detections(
     table: pa.Table, split: SplitGT, preset: EvalPreset, taxonomy: str, origin: str
 ) -> Submission:
@@ -361,15 +394,11 @@ def boxes_from_detections(
     n = len(order)
     first = np.searchsorted(s, s, side="left")
     xyz = col("tx_m", "ty_m", "tz_m")
-    boxes = EvalBoxes(
-        sample=s, order=np.arange(n, dtype=np.int64),
-        index_in_sample=np.arange(n, dtype=np.int64) - first, cls=cls[order],
-        score=col("score")[:, 0], xyz=xyz, wlh=col("width_m", "length_m", "height_m"),
-        quat=col("qw", "qx", "qy", "qz"), vel=col("vx_m_per_s", "vy_m_per_s"),
-        attr=np.full(n, -1, dtype=np.int64), num_pts=np.full(n, -1, dtype=np.int64),
-        ego_dist=ego_distance(xyz, split.ego_xyz[s]) if n else np.zeros(0),
+    boxes = _prediction_boxes(
+        s, np.arange(n, dtype=np.int64) - first, cls[order], col("score")[:, 0], xyz,
+        col("width_m", "length_m", "height_m"), col("qw", "qx", "qy", "qz"),
+        col("vx_m_per_s", "vy_m_per_s"), np.full(n, -1, dtype=np.int64), split, origin,
     )
-    _check_values(boxes, split, origin)
     per = np.bincount(s, minlength=len(split.sample_tokens)) if n else np.zeros(1)
     if per.max(initial=0) > preset.max_boxes_per_sample:
         i = int(np.argmax(per))
@@ -505,21 +534,10 @@ def _from_columns(
         else (np.zeros(0, dtype=np.int64))
     )
     xyz = arrays["translation"]
-    boxes = EvalBoxes(
-        sample=sample,
-        order=np.arange(n, dtype=np.int64),
-        index_in_sample=iis,
-        cls=cls,
-        score=score,
-        xyz=xyz,
-        wlh=arrays["size"],
-        quat=arrays["rotation"],
-        vel=arrays["velocity"],
-        attr=attr,
-        num_pts=np.full(n, -1, dtype=np.int64),
-        ego_dist=ego_distance(xyz, split.ego_xyz[sample]) if n else np.zeros(0),
+    boxes = _prediction_boxes(
+        sample, iis, cls, score, xyz, arrays["size"], arrays["rotation"], arrays["velocity"],
+        attr, split, path,
     )
-    _check_values(boxes, split, path)
     meta = raw.meta if isinstance(raw.meta, dict) else {"meta": raw.meta}
     return Submission(meta=meta, boxes=boxes, sample_order=[index[k] for k in keys])
 
@@ -616,21 +634,7 @@ def _load_slow(path: str, split: SplitGT, preset: EvalPreset) -> Submission:
             attr[k] = attrs[a] if a != "" else -1
             score[k] = _score(b, where, path)
             k += 1
-    boxes_ = EvalBoxes(
-        sample=sample,
-        order=np.arange(n, dtype=np.int64),
-        index_in_sample=iis,
-        cls=cls,
-        score=score,
-        xyz=xyz,
-        wlh=wlh,
-        quat=quat,
-        vel=vel,
-        attr=attr,
-        num_pts=np.full(n, -1, dtype=np.int64),
-        ego_dist=ego_distance(xyz, split.ego_xyz[sample]) if n else np.zeros(0),
-    )
-    _check_values(boxes_, split, path)
+    boxes_ = _prediction_boxes(sample, iis, cls, score, xyz, wlh, quat, vel, attr, split, path)
     meta = doc["meta"] if isinstance(doc["meta"], dict) else {"meta": doc["meta"]}
     return Submission(meta=meta, boxes=boxes_, sample_order=order)
 
