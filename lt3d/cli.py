@@ -43,6 +43,16 @@ def _mount_fusion() -> None:
 
 _mount_fusion()
 
+
+def _mount_reports() -> None:
+    from lt3d.reports import cli as reports_cli
+
+    for command in reports_cli.app.registered_commands:
+        app.registered_commands.append(command)
+
+
+_mount_reports()
+
 console = Console()
 err_console = Console(stderr=True)
 
