@@ -1,4 +1,4 @@
-"""The run registry: every benchmark run, its stages and its metrics, in ``<store>/registry.duckdb``.
+"""The run registry: every benchmark run, its stages and metrics, in ``<store>/registry.duckdb``.
 
 Tables (DDL in ``registry.sql``): ``runs``, ``run_stages``, ``run_methods``, ``run_metrics``.
 DuckDB lets one process hold a read-write connection to a file and blocks every other process
@@ -277,9 +277,11 @@ class Registry:
 
 def compare_runs(registry: Registry, a: str, b: str, threshold: float = 0.01,
                  metrics: Sequence[str] = ("ap_mean", "map", "group_map", "nds")) -> pa.Table:
-    """Per-value deltas ``b - a`` of two runs; ``regression`` where ``b`` is worse by more than
-    ``threshold`` (a higher value is better for every metric listed; TP errors are not compared
-    unless named, and for them a higher value is worse).
+    """Per-value deltas ``b - a`` of two runs, with the regressions flagged.
+
+    ``regression`` is true where ``b`` is worse than ``a`` by more than ``threshold``: lower for
+    the AP-like metrics, higher for TP errors (compared only when named in ``metrics``). A value
+    present in one run only has a null delta and is not a regression.
     """
     ra, rb = registry.resolve(a), registry.resolve(b)
     lower_better = [m for m in metrics if m in TP_ERRORS]
