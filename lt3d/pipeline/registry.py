@@ -179,7 +179,7 @@ class Registry:
                        calibration_key: str | None = None) -> None:
         """Record one evaluated method: its keys and every metric of its summary."""
         rows = flatten_summary(summary)
-        cols = list(zip(*rows, strict=True)) if rows else [[] for _ in range(6)]
+        cols: list[tuple[Any, ...]] = list(zip(*rows, strict=True)) if rows else [()] * 6
         n = len(rows)
         table = pa.table({
             "run_id": [run_id] * n, "method": [method] * n, "preset": [preset] * n,
