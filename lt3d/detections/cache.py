@@ -337,6 +337,44 @@ class DetectionCache:
         log.info("%s: %s (%d detections, %d scenes)", key, status, manifest["rows"], len(scenes))
         return CacheEntry(key, final, status, manifest)
 
+    def missing_scenes(self, spec: DetectorSpec, dataset: Dataset, split: str) -> list[str]:
+        """The split's scenes a run of ``spec`` would compute (none when the key is committed).
+
+        Scenes already staged by an unfinished run of the same inputs are not missing.
+        """
+        inputs = spec.key_inputs(dataset, split)
+        key = key_of(spec.name, inputs)
+        if (self.root / key / MANIFEST).is_file():
+            return []
+        staging = self.root / f"{key}{_PARTIAL}"
+        same = staging.is_dir() and _staged_inputs(staging) == _inputs_text(inputs)
+        return [s for s in split_scenes(dataset, split)
+                if not (same and _read_staged(staging / f"scene={s}/part.parquet", spec.table,
+                                              s) is not None)]
+
+    def stage_scene(self, spec: DetectorSpec, dataset: Dataset, split: str, scene: str,
+                    compute_scene: ComputeScene) -> None:
+        """Compute one scene of a run into the staging area (for runners that fan out).
+
+        The scene's file is written atomically; :meth:`run` then finds it staged and reuses it,
+        so a run fanned out scene by scene commits the same bytes as a sequential one. A scene
+        already staged (or a committed key) computes nothing.
+        """
+        check_taxonomy(dataset, spec.taxonomy)
+        inputs = spec.key_inputs(dataset, split)
+        key = key_of(spec.name, inputs)
+        if (self.root / key / MANIFEST).is_file():
+            return
+        if scene not in split_scenes(dataset, split):
+            raise InputError(f"expected a scene of split {split!r}", record=scene,
+                             field="scene_token")
+        staging = self._stage(key, inputs)
+        path = staging / f"scene={scene}/part.parquet"
+        if _read_staged(path, spec.table, scene) is not None:
+            return
+        table = _SceneChecker(spec, dataset).check(compute_scene(scene), scene)
+        write_table(table, path, spec.table)
+
     def _stage(self, key: str, inputs: Mapping[str, Any]) -> Path:
         """The staging folder of ``key``, emptied if it holds another run's inputs."""
         staging = self.root / f"{key}{_PARTIAL}"

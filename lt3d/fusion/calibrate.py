@@ -397,10 +397,11 @@ class _Scorer:
     the stored matches (:class:`_Matched`); any other candidate is fused by :func:`fuse`.
     """
 
-    def __init__(self, method: str, inputs: FusionInputs) -> None:
+    def __init__(self, method: str, inputs: FusionInputs,
+                 overrides: Mapping[str, Any] | None = None) -> None:
         self.method = method
         self.inputs = inputs
-        self.base = resolve_params(method)
+        self.base = resolve_params(method, overrides)
         self.lca0 = replace(inputs.preset, lca_levels=(0,))
         self.candidates = 0
         gt_cls = inputs.gt.gt.cls
@@ -511,9 +512,10 @@ def _with(params: Mapping[str, Any], table: str, cls: str | None, value: float) 
 
 
 def _tune_temperature(
-    scorer: _Scorer, base: FusionParams, order: list[str], grid: Mapping[str, list[float]]
+    scorer: _Scorer, base: FusionParams, order: list[str], grid: Mapping[str, list[float]],
+    initial: Mapping[str, Any],
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    params: dict[str, Any] = {}
+    params: dict[str, Any] = _copy(initial)
     steps: list[dict[str, Any]] = []
     tables = [t for t in _PER_CLASS_TEMPERATURE if t in grid]
     for cls in order:
@@ -558,9 +560,10 @@ def _tune_temperature(
 
 
 def _tune_linear(
-    scorer: _Scorer, base: FusionParams, order: list[str], grid: Mapping[str, Any]
+    scorer: _Scorer, base: FusionParams, order: list[str], grid: Mapping[str, Any],
+    initial: Mapping[str, Any],
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    params: dict[str, Any] = {}
+    params: dict[str, Any] = _copy(initial)
     steps: list[dict[str, Any]] = []
     step = float(grid["factor_step"])
     lo, hi = float(grid["factor_min"]), float(grid["factor_max"])
@@ -598,9 +601,10 @@ def calibration_key(
     inputs: FusionInputs,
     train_split: str,
     grid: Mapping[str, Any],
+    params: Mapping[str, Any] | None = None,
 ) -> tuple[str, dict[str, Any]]:
-    """The artifact key and the facts it hashes."""
-    base = resolve_params(method)
+    """The artifact key and the facts it hashes (``params``: the fixed overrides, if any)."""
+    base = resolve_params(method, params)
     p = inputs.preset
     facts = {
         "calibration_version": CALIBRATION_VERSION,
@@ -615,6 +619,8 @@ def calibration_key(
         "grid": dict(grid),
         "eval_preset": {"name": p.name, "version": p.version, "config_hash": p.config_hash()},
     }
+    if params:
+        facts["params"] = json.loads(canonical_json(dict(params)))
     digest = hashlib.sha256(canonical_json(facts).encode()).hexdigest()[:16]
     return f"{method}-{digest}", facts
 
@@ -630,6 +636,7 @@ def calibrate(
     grid: Mapping[str, Any] | None = None,
     train_split: str = "mini_train",
     inputs: FusionInputs | None = None,
+    params: Mapping[str, Any] | None = None,
 ) -> CalibrationResult:
     """Calibrate a late-fusion method's per-class parameters on ``split`` (module docstring).
 
@@ -644,6 +651,8 @@ def calibrate(
         grid: the search grid (default: ``data/calibration.toml`` for the preset's rule).
         train_split: the split whose annotation counts order the classes.
         inputs: the inputs already loaded by :func:`load_inputs` (must match the other args).
+        params: fixed overrides of the preset (e.g. ``{"w": 0.5}``) the tuning starts from and
+            keeps; they are part of the key and of the artifact's ``params``.
 
     Returns:
         The artifact: ``params`` (overrides of the preset), ``steps`` (every value tried and its
@@ -656,7 +665,8 @@ def calibrate(
         UnknownName: an unknown method, dataset or key.
     """
     t0 = time.perf_counter()
-    base = resolve_params(method)
+    overrides = _copy(params or {})
+    base = resolve_params(method, overrides)
     if base.method != "late":
         raise InputError(f"expected a late-fusion method to calibrate, got {method!r}",
                          field="method")
@@ -671,21 +681,21 @@ def calibrate(
     if load_eval_preset("lt3d").taxonomy != base.taxonomy:
         raise InputError(f"expected the fusion taxonomy {base.taxonomy} to be evaluated",
                          field="taxonomy")
-    key, facts = calibration_key(method, inputs, train_split, g)
+    key, facts = calibration_key(method, inputs, train_split, g, overrides)
     path = _calibration_dir(st) / f"{key}.json"
     if path.is_file():
         found = load_calibration(str(path), st)
         log.info("%s: cached", key)
         return CalibrationResult(key, path, "cached", found.artifact)
     # The full fusion first: it validates the inputs (``fuse``'s errors) before any shortcut.
-    before = group_maps(inputs.evaluate(inputs.fuse(method, None)).summary)
+    before = group_maps(inputs.evaluate(inputs.fuse(method, overrides or None)).summary)
     order, counts, counted = class_order(inputs, train_split)
-    scorer = _Scorer(method, inputs)
+    scorer = _Scorer(method, inputs, overrides)
     if base.calibration == "temperature":
-        params, steps = _tune_temperature(scorer, base, order, g)
+        tuned, steps = _tune_temperature(scorer, base, order, g, overrides)
     else:
-        params, steps = _tune_linear(scorer, base, order, g)
-    after = group_maps(inputs.evaluate(inputs.fuse(method, params)).summary)
+        tuned, steps = _tune_linear(scorer, base, order, g, overrides)
+    after = group_maps(inputs.evaluate(inputs.fuse(method, tuned)).summary)
     accepted = not after["All"] < before["All"]
     doc = {
         "schema": SCHEMA,
@@ -695,9 +705,10 @@ def calibrate(
         "order": order,
         "counts": dict(zip(order, counts, strict=True)),
         "counted_split": counted,
-        "tuned_params": params,
-        "params": params if accepted else {},
-        "fused_config_hash": resolve_params(method, params if accepted else None).config_hash(),
+        "tuned_params": tuned,
+        "params": tuned if accepted else overrides,
+        "fused_config_hash": resolve_params(method, tuned if accepted else overrides or None
+                                            ).config_hash(),
         "accepted": accepted,
         "before": before,
         "after": after,

@@ -8,11 +8,11 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from lt3d.detections.cache import CacheEntry, DetectionCache, DetectorSpec
+from lt3d.detections.cache import CacheEntry, ComputeScene, DetectionCache, DetectorSpec
 from lt3d.errors import InputError
 from lt3d.fusion.api import fuse
 from lt3d.fusion.params import resolve_params
-from lt3d.io.store import Store
+from lt3d.io.store import Dataset, Store
 
 
 def run_fuse(
@@ -36,6 +36,28 @@ def run_fuse(
     ``calibration`` names a calibration artifact (:func:`lt3d.fusion.calibrate.calibrate`, by key
     or JSON path) of ``method``: its parameters are applied first, then ``params`` on top
     (per-class tables merged class by class).
+    """
+    store = store if isinstance(store, Store) else Store(store)
+    spec, ds, split, compute, notes = fuse_job(method, dataset, split, lidar_key, camera_key,
+                                               store, params=params, calibration=calibration)
+    return DetectionCache(store).run(spec, ds, split, compute, notes=notes)
+
+
+def fuse_job(
+    method: str,
+    dataset: str,
+    split: str,
+    lidar_key: str,
+    camera_key: str | None = None,
+    store: Store | str | Path | None = None,
+    *,
+    params: dict[str, Any] | None = None,
+    calibration: str | None = None,
+) -> tuple[DetectorSpec, Dataset, str, ComputeScene, dict[str, Any]]:
+    """What :func:`run_fuse` runs, for runners that fan the scenes out.
+
+    Returns the fused entry's spec, the dataset, the split, the per-scene computation and the
+    manifest notes.
     """
     store = store if isinstance(store, Store) else Store(store)
     ds = store.open_dataset(dataset)
@@ -88,7 +110,7 @@ def run_fuse(
         result = fuse(method, lid, cam2d, cam3d, sens, params)
         return result.detections
 
-    return cache.run(spec, ds, split, compute,
-                     notes={"method": method, "lidar": lidar_entry.key,
-                            "camera": cam_entry.key if cam_entry else None,
-                            **({"calibration": calibration_key} if calibration_key else {})})
+    notes = {"method": method, "lidar": lidar_entry.key,
+             "camera": cam_entry.key if cam_entry else None,
+             **({"calibration": calibration_key} if calibration_key else {})}
+    return spec, ds, split, compute, notes

@@ -91,7 +91,7 @@ def ap_by_distance(
             split.racks,
         )
         r = evaluate_boxes(res.pred.subset(p_in), sub_split, res.preset)
-        kept_gt = r.gt.subset(r.gt_keep)
+        kept_gt = r.gt  # already the GT kept by the filters
         for i, c in enumerate(names):
             rows["bin_lo_m"].append(lo)
             rows["bin_hi_m"].append(hi)

@@ -1,0 +1,232 @@
+"""A benchmark run: the plan of a config, the run's bookkeeping, and the sequential runner.
+
+:func:`plan` turns a :class:`~lt3d.config.BenchmarkConfig` into an ordered list of
+:class:`~lt3d.pipeline.stages.Step` (ingest, detect per role and split, calibrate, fuse,
+evaluate per method and preset, report). A runner executes the steps in order; this module's
+:func:`run_benchmark` runs them in-process (``lt3d benchmark --no-prefect``), the Prefect flows in
+``flows/`` run the same steps as tasks and subflows. Both record the run through
+:class:`BenchmarkRun` (the registry) and run the data checks after each stage.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from lt3d.config import BenchmarkConfig
+from lt3d.errors import LT3DError
+from lt3d.fusion.params import resolve_params
+from lt3d.io.store import Store
+from lt3d.pipeline.registry import Registry, StageRecord, new_run_id
+from lt3d.pipeline.stages import SCENE_STAGES, StageResult, Step, run_step
+
+log = logging.getLogger(__name__)
+
+STAGE_ORDER = ("ingest", "detect", "calibrate", "fuse", "evaluate", "report")
+_CAMERA_ROLE = {"late": "camera_2d", "mmf": "camera_3d"}
+
+
+class CheckFailed(LT3DError):
+    """A data check found offending rows after a stage."""
+
+
+def method_kind(method: str) -> str:
+    """``late``, ``mmf`` or ``identity`` (the LiDAR detections as they are)."""
+    return resolve_params(method).method
+
+
+def plan(cfg: BenchmarkConfig, run_id: str = "") -> list[Step]:
+    """The steps of a benchmark, in an order that respects their dependencies."""
+    common = {"_config": cfg.name}
+    steps = [Step("ingest", "ingest", {}, {**common, "dataset": cfg.dataset.name,
+                                           "source": cfg.dataset.source.model_dump(mode="json")})]
+    ev, cal = cfg.splits.evaluate, cfg.splits.calibrate
+    roles_eval = {"lidar"} | {_CAMERA_ROLE[k] for m in cfg.fusion.methods
+                              if (k := method_kind(m)) in _CAMERA_ROLE}
+    needed: list[tuple[str, str]] = []
+    if cfg.fusion.calibrate:
+        needed += [("lidar", cal), ("camera_2d", cal)]
+    needed += [(r, ev) for r in ("lidar", "camera_2d", "camera_3d") if r in roles_eval]
+    for role, split in dict.fromkeys(needed):
+        det = getattr(cfg.detectors, role)
+        steps.append(Step("detect", f"detect:{role}:{split}", {"dataset": "ingest"}, {
+            **common, "role": role, "split": split, "name": det.name, "seed": det.seed,
+            "params": det.params,
+            "import": det.import_.model_dump(mode="json") if det.import_ else None}))
+    for method in cfg.fusion.calibrate:
+        steps.append(Step("calibrate", f"calibrate:{method}", {
+            "dataset": "ingest", "lidar": f"detect:lidar:{cal}",
+            "camera": f"detect:camera_2d:{cal}"}, {
+            **common, "method": method, "split": cal, "train_split": cfg.splits.train or cal,
+            "params": cfg.fusion_params(method), "grid": cfg.fusion.grid.get(method) or {}}))
+    evaluated: dict[str, dict[str, str]] = {}
+    for method in cfg.fusion.methods:
+        kind = method_kind(method)
+        extra = {"calibration": f"calibrate:{method}"} if method in cfg.fusion.calibrate else {}
+        if kind == "identity":
+            evaluated[method] = {"detections": f"detect:lidar:{ev}"}
+            continue
+        steps.append(Step("fuse", f"fuse:{method}", {
+            "dataset": "ingest", "lidar": f"detect:lidar:{ev}",
+            "camera": f"detect:{_CAMERA_ROLE[kind]}:{ev}", **extra}, {
+            **common, "method": method, "split": ev, "params": cfg.fusion_params(method)}))
+        evaluated[method] = {"detections": f"fuse:{method}", **extra}
+    evals = []
+    for method, needs in evaluated.items():
+        for preset in cfg.evaluation.presets:
+            slot = f"evaluate:{method}:{preset}"
+            evals.append(slot)
+            steps.append(Step("evaluate", slot, {"dataset": "ingest", **needs}, {
+                **common, "method": method, "preset": preset, "split": ev,
+                "breakdowns": list(cfg.evaluation.breakdowns)}))
+    if cfg.report.enabled:
+        steps.append(Step("report", "report", {s: s for s in evals},
+                          {**common, "run_id": run_id}))
+    return steps
+
+
+def group_by_stage(steps: Sequence[Step]) -> list[tuple[str, list[Step]]]:
+    """Consecutive steps of the same stage, in plan order."""
+    out: list[tuple[str, list[Step]]] = []
+    for s in steps:
+        if out and out[-1][0] == s.stage:
+            out[-1][1].append(s)
+        else:
+            out.append((s.stage, [s]))
+    return out
+
+
+@dataclass
+class BenchmarkRun:
+    """The bookkeeping of one run: its registry rows, results and checks.
+
+    Use :meth:`start`, then :meth:`record` each result, :meth:`check` after each stage, and
+    :meth:`finish`.
+    """
+
+    cfg: BenchmarkConfig
+    store: Store
+    run_id: str
+    results: dict[str, StageResult] = field(default_factory=dict)
+    started: float = field(default_factory=time.perf_counter)
+
+    @classmethod
+    def start(cls, cfg: BenchmarkConfig, store: Store, run_id: str | None = None
+              ) -> BenchmarkRun:
+        """Register a new run (status ``running``)."""
+        run = cls(cfg, store, run_id or new_run_id())
+        Registry(store).start_run(run.run_id, cfg.name, cfg.config_hash(), cfg.canonical_json())
+        log.info("run %s: config %s (%s)", run.run_id, cfg.name, cfg.config_hash())
+        return run
+
+    def steps(self) -> list[Step]:
+        """The plan of this run."""
+        return plan(self.cfg, self.run_id)
+
+    def record(self, result: StageResult) -> None:
+        """Record a stage result (and, for an evaluation, its metrics)."""
+        self.results[result.slot] = result
+        reg = Registry(self.store)
+        reg.add_stage(self.run_id, StageRecord(result.stage, result.slot, result.key,
+                                               result.status, result.reason, result.seconds,
+                                               result.inputs))
+        if result.stage == "evaluate":
+            summary = json.loads((Path(result.ref["path"]) / "metrics_summary.json").read_text())
+            reg.add_evaluation(self.run_id, str(result.ref["method"]), str(result.ref["preset"]),
+                               str(result.ref["detections"]), result.key, summary,
+                               result.ref.get("calibration"))
+
+    def check(self, stage: str) -> None:
+        """Run the data checks after a stage; raise :class:`CheckFailed` on offending rows."""
+        if not self.cfg.report.checks:
+            return
+        from lt3d.reports.checks import run_checks
+
+        t0 = time.perf_counter()
+        results = run_checks(self.store)
+        failed = [c for c in results if c.rows > 0]
+        status = "failed" if failed else "passed"
+        reason = "; ".join(f"{c.name}: {c.rows} rows" for c in failed) or f"{len(results)} checks"
+        Registry(self.store).add_stage(self.run_id, StageRecord(
+            "check", f"check:{stage}", None, status, reason, time.perf_counter() - t0, {}))
+        if failed:
+            raise CheckFailed(f"data checks failed after {stage}: {reason}")
+
+    def finish(self, error: BaseException | None = None) -> None:
+        """Close the run as ``completed`` (or ``failed`` with the error)."""
+        ing = self.results.get("ingest")
+        dets = {s: r.key for s, r in self.results.items() if r.stage == "detect"}
+        rep = self.results.get("report")
+        Registry(self.store).finish_run(
+            self.run_id, "failed" if error else "completed",
+            dataset=ing.ref["dataset"] if ing else None,
+            fingerprint=ing.ref["fingerprint"] if ing else None,
+            calibrate_split=self.cfg.splits.calibrate, evaluate_split=self.cfg.splits.evaluate,
+            detector_keys=dets or None, error=repr(error)[:2000] if error else None,
+            report_path=rep.ref["html"] if rep else None)
+
+    def table(self, preset: str | None = None) -> list[dict[str, Any]]:
+        """The method table: one row per method with its headline figures under ``preset``."""
+        preset = preset or self.cfg.evaluation.presets[0]
+        rows = []
+        for r in self.results.values():
+            if r.stage == "evaluate" and r.ref["preset"] == preset:
+                rows.append({"method": r.ref["method"], **r.ref["headline"]})
+        order = {m: i for i, m in enumerate(self.cfg.fusion.methods)}
+        return sorted(rows, key=lambda row: order.get(str(row["method"]), 99))
+
+
+SceneMap = Callable[[Callable[[str], str], list[str]], Iterable[str]]
+
+
+@dataclass(frozen=True)
+class _SceneCall:
+    """One step's per-scene computation, as a picklable callable of the scene token."""
+
+    fn: Callable[[Step, Mapping[str, StageResult], str, Store], str]
+    step: Step
+    upstream: Mapping[str, StageResult]
+    store: Store
+
+    def __call__(self, scene: str) -> str:
+        return self.fn(self.step, self.upstream, scene, self.store)
+
+
+def run_steps(run: BenchmarkRun, steps: Sequence[Step], *,
+              scene_map: SceneMap | None = None,
+              on_result: Callable[[StageResult], None] | None = None) -> None:
+    """Run steps in order in this process; ``scene_map`` fans per-scene work out if given."""
+    for stage, group in group_by_stage(steps):
+        for step in group:
+            if scene_map is not None and step.stage in SCENE_STAGES:
+                list_scenes, one_scene = SCENE_STAGES[step.stage]
+                up = {role: run.results[slot] for role, slot in step.needs.items()}
+                scenes = list_scenes(step, up, run.store)
+                if scenes:
+                    list(scene_map(_SceneCall(one_scene, step, up, run.store), scenes))
+                    step = replace(step, params={**step.params, "_fanned_out": True})
+            result = run_step(step, run.results, run.store)
+            run.record(result)
+            if on_result is not None:
+                on_result(result)
+        run.check(stage)
+
+
+def run_benchmark(cfg: BenchmarkConfig, store: Store | str | Path | None = None, *,
+                  scene_map: SceneMap | None = None,
+                  on_result: Callable[[StageResult], None] | None = None) -> BenchmarkRun:
+    """Run a whole benchmark in this process (no Prefect); return the finished run."""
+    st = store if isinstance(store, Store) else Store(store)
+    run = BenchmarkRun.start(cfg, st)
+    try:
+        run_steps(run, run.steps(), scene_map=scene_map, on_result=on_result)
+    except BaseException as exc:
+        run.finish(exc)
+        raise
+    run.finish()
+    return run

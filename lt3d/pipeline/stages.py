@@ -1,0 +1,480 @@
+"""The stage functions: ingest, detect, calibrate, fuse, evaluate, report.
+
+Every stage function has the same shape: ``stage(step, upstream, store) -> StageResult``. It
+computes the key of its artifact from its inputs (upstream keys and its small config), returns
+at once with status ``cached`` when that artifact exists, and otherwise computes it, writing it
+atomically (temporary path, then rename). Results name artifacts by key; they never carry
+arrays. The caches are lt3d's own (content keys over Parquet), not Prefect's.
+
+Stages that fan out per scene (``detect``, ``fuse``) also expose ``scenes(step, upstream,
+store)`` and ``scene(step, upstream, scene, store)``: a runner may compute the scenes anywhere
+(e.g. on Dask workers sharing the store), then call the stage function, which finds them staged
+and commits the entry (the same bytes as a sequential run).
+
+Why a stage ran is recorded per *slot* (e.g. ``detect:camera_2d:mini_val``): the key inputs
+of the slot's last result in this store are kept in ``<store>/artifacts/slots/<config>/``, and
+a computed stage names the inputs that changed since (``camera_2d: sim-camera-2d-3f.. ->
+sim-camera-2d-9a..``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+import lt3d
+from lt3d.detections.cache import DetectionCache, canonical_json
+from lt3d.errors import InputError, LT3DError
+from lt3d.io.schemas import SCHEMA_VERSION
+from lt3d.io.store import Store, write_manifest
+
+log = logging.getLogger(__name__)
+
+#: Bumped when a stage's output for the same inputs changes.
+STAGE_VERSIONS = {"ingest": 1, "detect": 1, "calibrate": 1, "fuse": 1, "evaluate": 1,
+                  "report": 1}
+
+
+@dataclass(frozen=True)
+class Step:
+    """One stage call of a benchmark plan.
+
+    Attributes:
+        stage: the stage function's name (``ingest``, ``detect``, ...).
+        slot: the step's id, unique in the plan (``detect:lidar:mini_val``).
+        needs: upstream slots, by role (``{"dataset": "ingest", "lidar": "detect:lidar:..."}``).
+        params: the step's small config (JSON values only).
+    """
+
+    stage: str
+    slot: str
+    needs: Mapping[str, str] = field(default_factory=dict)
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What a stage returns: its artifact's key and reference, and whether it was computed.
+
+    Attributes:
+        stage: the stage.
+        slot: the step's slot.
+        key: the artifact key.
+        status: ``computed``, ``cached`` or ``resumed (...)``.
+        reason: why (``unchanged``, ``new``, or the key inputs that changed).
+        seconds: wall time of the stage call.
+        inputs: the key inputs (flat: name -> key, hash or value).
+        ref: small facts downstream stages need (dataset name, paths, ...).
+    """
+
+    stage: str
+    slot: str
+    key: str
+    status: str
+    reason: str
+    seconds: float
+    inputs: Mapping[str, Any]
+    ref: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def computed(self) -> bool:
+        """Whether the stage computed (part of) its artifact."""
+        return self.status != "cached"
+
+
+Upstream = Mapping[str, StageResult]
+
+
+def _hash(value: Any) -> str:
+    return hashlib.sha256(canonical_json(value).encode()).hexdigest()[:16]
+
+
+def _atomic_json(path: Path, doc: Mapping[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+# -- slots: why a stage ran ------------------------------------------------------------------
+def _slot_path(store: Store, config: str, slot: str) -> Path:
+    safe = slot.replace(":", "__").replace("/", "_")
+    return store.root / "artifacts" / "slots" / config / f"{safe}.json"
+
+
+def explain(store: Store, config: str, slot: str, key: str, inputs: Mapping[str, Any],
+            status: str) -> str:
+    """Why a slot's stage has this status, from the slot's last recorded inputs."""
+    path = _slot_path(store, config, slot)
+    prev: dict[str, Any] | None = None
+    if path.is_file():
+        try:
+            prev = json.loads(path.read_text())
+        except ValueError:
+            prev = None
+    if prev is None:
+        return "found in the cache" if status == "cached" else "new (no earlier run)"
+    if prev.get("key") == key:
+        if status == "cached":
+            return "unchanged"
+        return "inputs unchanged; artifact missing or unfinished"
+    old = prev.get("inputs", {})
+    changed = [k for k in sorted(set(old) | set(inputs)) if old.get(k) != inputs.get(k)]
+    text = ", ".join(f"{k}: {old.get(k)} -> {inputs.get(k)}" for k in changed)
+    return ("changed back to cached inputs; " if status == "cached" else "changed ") + (
+        text or "key version")
+
+
+def remember(store: Store, config: str, result: StageResult) -> None:
+    """Record a slot's latest key inputs (for :func:`explain` next time)."""
+    _atomic_json(_slot_path(store, config, result.slot),
+                 {"key": result.key, "inputs": dict(result.inputs)})
+
+
+# -- ingest ----------------------------------------------------------------------------------
+def _ingest_inputs(params: Mapping[str, Any]) -> dict[str, Any]:
+    source = dict(params["source"])
+    inputs: dict[str, Any] = {"dataset": params["dataset"], "source": _hash(source),
+                              "source_kind": source["kind"],
+                              "version": STAGE_VERSIONS["ingest"],
+                              "schema_version": SCHEMA_VERSION}
+    if source["kind"] == "nuscenes":
+        root = Path(source["dataroot"]) / source["version"]
+        if not root.is_dir():
+            raise InputError("expected a folder of nuScenes tables", file=str(root))
+        digest = hashlib.sha256()
+        for p in sorted(root.glob("*.json")):
+            digest.update(p.name.encode())
+            with p.open("rb") as f:
+                for chunk in iter(lambda: f.read(1 << 22), b""):
+                    digest.update(chunk)
+        inputs["tables"] = digest.hexdigest()[:16]
+    return inputs
+
+
+def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
+    """Generate (synthetic source) and ingest the dataset; ``ref``: ``dataset``, ``fingerprint``.
+
+    Key: the dataset name, the source config (and, for nuScenes, a digest of its table files),
+    the stage and schema versions. Cached when the key's record exists and the store's
+    dataset still has the recorded fingerprint.
+    """
+    from lt3d.io.ingest.nuscenes import ingest_nuscenes
+
+    t0 = time.perf_counter()
+    p = step.params
+    inputs = _ingest_inputs(p)
+    key = f"{p['dataset']}-{_hash(inputs)}"
+    record = store.root / "artifacts" / "ingest" / f"{key}.json"
+    name = str(p["dataset"])
+    if record.is_file():
+        doc = json.loads(record.read_text())
+        if name in store.list_datasets() and store.open_dataset(name).fingerprint == doc[
+                "fingerprint"]:
+            return _result(step, store, p, key, "cached", t0, inputs,
+                           {"dataset": name, "fingerprint": doc["fingerprint"]})
+    source = dict(p["source"])
+    if source["kind"] == "synth":
+        from lt3d.synth import generate
+
+        final = store.root / "sources" / key
+        if not (final / "lt3d_synth.json").is_file():
+            partial = store.root / "sources" / f".{key}.partial-{uuid.uuid4().hex[:6]}"
+            generate(partial, scenes=int(source["scenes"]),
+                     samples_per_scene=int(source["samples_per_scene"]),
+                     seed=int(source["seed"]))
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(partial, final)
+        version = json.loads((final / "lt3d_synth.json").read_text())["version"]
+        res = ingest_nuscenes(final, version, store, name=name)
+    else:
+        res = ingest_nuscenes(source["dataroot"], source["version"], store, name=name,
+                              sweeps=bool(source.get("sweeps")),
+                              check_files=bool(source.get("check_files")))
+    fingerprint = store.open_dataset(name).fingerprint
+    del res
+    _atomic_json(record, {"key": key, "inputs": inputs, "fingerprint": fingerprint,
+                          "dataset": name, "lt3d_version": lt3d.__version__})
+    return _result(step, store, p, key, "computed", t0, inputs,
+                   {"dataset": name, "fingerprint": fingerprint})
+
+
+# -- detect ----------------------------------------------------------------------------------
+def _detector_job(step: Step, upstream: Upstream, store: Store) -> tuple[Any, ...]:
+    """(spec, dataset, split, compute_scene or None for imports) of a detect step."""
+    from lt3d.detections.cache import DetectorSpec
+    from lt3d.detectors.registry import get_detector
+    from lt3d.detectors.scene import load_scene
+    from lt3d.detectors.sim import TAXONOMY
+
+    p = step.params
+    ds = store.open_dataset(upstream["dataset"].ref["dataset"])
+    reg = get_detector(str(p["name"]))
+    params = reg.params(dict(p.get("params") or {}))
+    seed = int(p.get("seed", 0))
+    spec = DetectorSpec(
+        name=str(p["name"]), version=str(reg.version),
+        config={"params": params, "seed": seed, "simulated": reg.simulated},
+        taxonomy=TAXONOMY, kind="3d" if reg.table == "detections_3d" else "2d",
+        modality="lidar" if reg.modality == "lidar" else "camera",
+    )
+
+    def compute(scene: str) -> pa.Table:
+        return reg.run(load_scene(ds, scene), ds.dataroot, seed, params)
+
+    return spec, ds, str(p["split"]), compute, {"simulated": reg.simulated,
+                                                 "description": reg.description}
+
+
+def detect_scenes(step: Step, upstream: Upstream, store: Store) -> list[str]:
+    """The scenes a detect step still has to compute (empty when cached or an import)."""
+    if step.params.get("import"):
+        return []
+    spec, ds, split, _, _ = _detector_job(step, upstream, store)
+    return DetectionCache(store).missing_scenes(spec, ds, split)
+
+
+def detect_scene(step: Step, upstream: Upstream, scene: str, store: Store) -> str:
+    """Compute one scene of a detect step into the entry's staging area; return the scene."""
+    spec, ds, split, compute, _ = _detector_job(step, upstream, store)
+    DetectionCache(store).stage_scene(spec, ds, split, scene, compute)
+    return scene
+
+
+def detect(step: Step, upstream: Upstream, store: Store) -> StageResult:
+    """Run (or import) one detector on one split into the detection cache; ``ref``: ``table``."""
+    t0 = time.perf_counter()
+    p = step.params
+    cache = DetectionCache(store)
+    if p.get("import"):
+        from lt3d.detections.stage import import_detections
+
+        imp = dict(p["import"])
+        ds = store.open_dataset(upstream["dataset"].ref["dataset"])
+        split = str(p["split"])
+        paths = dict(imp["paths"])
+        if split not in paths:
+            raise InputError(f"expected an import path for split {split!r}, got {list(paths)}",
+                             field=f"detectors.{p['role']}.import.paths")
+        entry = import_detections(
+            cache, str(imp["format"]), paths[split], ds, split, str(p["name"]),
+            version=str(imp.get("version", "import")),
+            taxonomy=str(imp.get("taxonomy", "nuscenes-lt3d")))
+    else:
+        spec, ds, split, compute, notes = _detector_job(step, upstream, store)
+        entry = cache.run(spec, ds, split, compute, notes=notes)
+    inputs = {"detector": p["name"], "config": entry.manifest["config_hash"],
+              "dataset": ds.fingerprint[:16], "split": p["split"]}
+    status = "computed" if entry.status.startswith("resumed") and p.get("_fanned_out") else (
+        entry.status)
+    return _result(step, store, p, entry.key, status, t0, inputs,
+                   {"table": entry.table, "rows": entry.rows})
+
+
+# -- calibrate -------------------------------------------------------------------------------
+def calibrate(step: Step, upstream: Upstream, store: Store) -> StageResult:
+    """Tune a late-fusion method's per-class parameters on the calibrate split."""
+    from lt3d.fusion.calibrate import calibrate as tune
+
+    t0 = time.perf_counter()
+    p = step.params
+    ds = upstream["dataset"].ref["dataset"]
+    lidar, camera = upstream["lidar"].key, upstream["camera"].key
+    res = tune(str(p["method"]), ds, str(p["split"]), lidar, camera, store,
+               grid=p.get("grid") or None, train_split=str(p["train_split"]),
+               params=dict(p.get("params") or {}))
+    inputs = {"method": p["method"], "params": _hash(p.get("params") or {}),
+              "grid": _hash(p.get("grid") or {}), "lidar": lidar, "camera": camera,
+              "split": p["split"], "train_split": p["train_split"]}
+    return _result(step, store, p, res.key, res.status, t0, inputs,
+                   {"accepted": bool(res.artifact["accepted"])})
+
+
+# -- fuse ------------------------------------------------------------------------------------
+def _fuse_args(step: Step, upstream: Upstream) -> dict[str, Any]:
+    p = step.params
+    cal = upstream.get("calibration")
+    return {"method": str(p["method"]), "dataset": upstream["dataset"].ref["dataset"],
+            "split": str(p["split"]), "lidar_key": upstream["lidar"].key,
+            "camera_key": upstream["camera"].key if "camera" in upstream else None,
+            # a calibration's params already hold the fixed overrides it started from
+            "params": None if cal is not None else (dict(p.get("params") or {}) or None),
+            "calibration": cal.key if cal is not None else None}
+
+
+def fuse_scenes(step: Step, upstream: Upstream, store: Store) -> list[str]:
+    """The scenes a fuse step still has to compute."""
+    from lt3d.fusion.run import fuse_job
+
+    spec, ds, split, _, _ = fuse_job(**_fuse_args(step, upstream), store=store)
+    return DetectionCache(store).missing_scenes(spec, ds, split)
+
+
+def fuse_scene(step: Step, upstream: Upstream, scene: str, store: Store) -> str:
+    """Fuse one scene into the fused entry's staging area; return the scene."""
+    from lt3d.fusion.run import fuse_job
+
+    spec, ds, split, compute, _ = fuse_job(**_fuse_args(step, upstream), store=store)
+    DetectionCache(store).stage_scene(spec, ds, split, scene, compute)
+    return scene
+
+
+def fuse(step: Step, upstream: Upstream, store: Store) -> StageResult:
+    """Fuse LiDAR with camera detections (after calibration, when the plan has one)."""
+    from lt3d.fusion.run import fuse_job
+
+    t0 = time.perf_counter()
+    p = step.params
+    args = _fuse_args(step, upstream)
+    spec, ds, split, compute, notes = fuse_job(**args, store=store)
+    entry = DetectionCache(store).run(spec, ds, split, compute, notes=notes)
+    inputs = {"method": p["method"], "params": _hash(p.get("params") or {}),
+              "lidar": args["lidar_key"], "camera": args["camera_key"],
+              "calibration": args["calibration"]}
+    status = "computed" if entry.status.startswith("resumed") and p.get("_fanned_out") else (
+        entry.status)
+    return _result(step, store, p, entry.key, status, t0, inputs, {"rows": entry.rows})
+
+
+# -- evaluate --------------------------------------------------------------------------------
+def evaluate(step: Step, upstream: Upstream, store: Store) -> StageResult:
+    """Evaluate a method's 3D detections under a preset into ``<store>/evaluations/<key>/``.
+
+    ``ref``: ``path``, ``method``, ``preset``, ``detections`` (the evaluated key) and the
+    headline figures (``summary``: All/Many/Medium/Few, mAP_H, NDS) for the run table.
+    """
+    from lt3d.metrics.presets import load_preset
+    from lt3d.metrics.run import run_evaluate
+
+    t0 = time.perf_counter()
+    p = step.params
+    det = upstream["detections"]
+    ds = store.open_dataset(upstream["dataset"].ref["dataset"])
+    preset = load_preset(str(p["preset"]))
+    breakdowns = tuple(p.get("breakdowns") or ())
+    inputs = {"detections": det.key, "preset": preset.name, "preset_config": preset.config_hash(),
+              "dataset": ds.fingerprint[:16], "split": p["split"],
+              "breakdowns": ",".join(breakdowns), "version": STAGE_VERSIONS["evaluate"]}
+    key = f"{preset.name}-{_hash(inputs)}"
+    final = store.root / "evaluations" / key
+    status = "cached"
+    if not (final / "_manifest.json").is_file():
+        status = "computed"
+        partial = final.with_name(f".{key}.partial-{uuid.uuid4().hex[:6]}")
+        try:
+            res = run_evaluate(det.key, ds.name, str(p["split"]), preset.name, partial, store,
+                               breakdowns)
+            write_manifest(partial / "_manifest.json", {
+                "key": key, "inputs": inputs, "method": p["method"],
+                "lt3d_version": lt3d.__version__, "schema_version": SCHEMA_VERSION,
+                "files": sorted(f.name for f in partial.iterdir()),
+            })
+            del res
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(partial, final)
+        finally:
+            if partial.exists():
+                shutil.rmtree(partial, ignore_errors=True)
+    summary = json.loads((final / "metrics_summary.json").read_text())
+    return _result(step, store, p, key, status, t0, inputs, {
+        "path": str(final), "method": p["method"], "preset": preset.name,
+        "detections": det.key, "headline": headline(summary),
+        "calibration": upstream["calibration"].key if "calibration" in upstream else None,
+    })
+
+
+def headline(summary: Mapping[str, Any]) -> dict[str, float | None]:
+    """All/Many/Medium/Few mAP (LCA0), mAP_H at LCA1/LCA2 and NDS of a summary."""
+    out: dict[str, float | None] = {}
+    groups = summary.get("groups") or {}
+    for g in ("All", "Many", "Medium", "Few"):
+        out[g] = float(groups[g]["LCA0"]) if g in groups else (
+            float(summary["mean_ap"]) if g == "All" else None)
+    hier = summary.get("hierarchy") or {}
+    for level in ("LCA1", "LCA2"):
+        out[f"mAP_H {level}"] = float(hier[level]["mean_ap"]) if level in hier else None
+    out["NDS"] = float(summary["nd_score"])
+    return out
+
+
+# -- report ----------------------------------------------------------------------------------
+def report(step: Step, upstream: Upstream, store: Store) -> StageResult:
+    """The HTML + Markdown report of the run's evaluations, in ``<store>/reports/<key>/``.
+
+    Key: every evaluation key of the run and the report version; an unchanged re-run finds it.
+    """
+    t0 = time.perf_counter()
+    p = step.params
+    evals = sorted((r.ref["method"], r.ref["preset"], r.key) for s, r in upstream.items()
+                   if r.stage == "evaluate")
+    inputs = {"evaluations": _hash(evals), "version": STAGE_VERSIONS["report"]}
+    for method, preset, key in evals:
+        inputs[f"{method}/{preset}"] = key
+    key = f"report-{_hash(inputs)}"
+    final = store.root / "reports" / key
+    status = "cached"
+    if not (final / "report.html").is_file():
+        status = "computed"
+        writer = REPORT_WRITER.get("write")
+        if writer is None:
+            raise LT3DError("no report writer registered")
+        writer(store, str(p["run_id"]), final)
+    return _result(step, store, p, key, status, t0, inputs,
+                   {"html": str(final / "report.html"), "markdown": str(final / "report.md")})
+
+
+def _default_report_writer(store: Store, run_id: str, out_dir: Path) -> None:
+    from lt3d.reports.html import write_report
+
+    write_report(store, run_id, out_dir)
+
+
+#: The report writer (replaceable in tests); ``write(store, run_id, out_dir)``.
+REPORT_WRITER: dict[str, Callable[[Store, str, Path], None]] = {
+    "write": _default_report_writer}
+
+
+# -- dispatch --------------------------------------------------------------------------------
+def _result(step: Step, store: Store, params: Mapping[str, Any], key: str, status: str,
+            t0: float, inputs: Mapping[str, Any], ref: Mapping[str, Any]) -> StageResult:
+    config = str(params.get("_config", "default"))
+    reason = explain(store, config, step.slot, key, inputs, status)
+    res = StageResult(step.stage, step.slot, key, status, reason, time.perf_counter() - t0,
+                      dict(inputs), dict(ref))
+    remember(store, config, res)
+    log.info("%-28s %-9s %s (%s)", step.slot, status, key, reason)
+    return res
+
+
+StageFn = Callable[[Step, Upstream, Store], StageResult]
+
+STAGES: dict[str, StageFn] = {
+    "ingest": ingest, "detect": detect, "calibrate": calibrate, "fuse": fuse,
+    "evaluate": evaluate, "report": report,
+}
+#: Stages that can fan out per scene: (scenes still to compute, compute one scene).
+SCENE_STAGES: dict[str, tuple[Callable[[Step, Upstream, Store], list[str]],
+                              Callable[[Step, Upstream, str, Store], str]]] = {
+    "detect": (detect_scenes, detect_scene), "fuse": (fuse_scenes, fuse_scene),
+}
+
+
+def run_step(step: Step, upstream: Upstream, store: Store) -> StageResult:
+    """Run one step (its stage function) with the results of the slots it needs."""
+    fn = STAGES.get(step.stage)
+    if fn is None:
+        raise LT3DError(f"unknown stage {step.stage!r}; expected one of {sorted(STAGES)}")
+    return fn(step, {role: upstream[slot] for role, slot in step.needs.items()}, store)
