@@ -1,5 +1,6 @@
-"""Prefect flows: thin wiring of the stage functions in :mod:`lt3d` (added with orchestration).
+"""Prefect 3 flows: one per stage and ``benchmark``, which chains them as subflows.
 
-Rules (shared spec style.md, section 1): flows pass references and small configs, never arrays;
-retries only on I/O; no maths here. ``lt3d`` itself never imports Prefect.
+Flows only wire: every task calls one lt3d stage function with steps, upstream results (keys and
+small references) and the store root, never arrays. Caching is lt3d's (content keys), so every
+task is ``NO_CACHE`` and results are not persisted by Prefect.
 """

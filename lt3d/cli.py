@@ -53,6 +53,17 @@ def _mount_reports() -> None:
 
 _mount_reports()
 
+
+def _mount_pipeline() -> None:
+    from lt3d.pipeline import cli as pipeline_cli
+
+    app.command("benchmark")(pipeline_cli.benchmark)
+    app.command("serve")(pipeline_cli.serve)
+    app.add_typer(pipeline_cli.runs_app, name="runs")
+
+
+_mount_pipeline()
+
 console = Console()
 err_console = Console(stderr=True)
 
@@ -71,6 +82,9 @@ def configure_environment() -> None:
         handlers=[RichHandler(console=err_console, show_path=False, show_time=False)],
         force=True,
     )
+    from lt3d.runtime import configure_logging
+
+    configure_logging(level)
 
 
 @app.callback()

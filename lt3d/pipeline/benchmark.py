@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,10 @@ log = logging.getLogger(__name__)
 
 STAGE_ORDER = ("ingest", "detect", "calibrate", "fuse", "evaluate", "report")
 _CAMERA_ROLE = {"late": "camera_2d", "mmf": "camera_3d"}
+
+
+#: Callables told of every recorded stage result (the CLI's progress bar listens here).
+LISTENERS: list[Callable[[StageResult], None]] = []
 
 
 class CheckFailed(LT3DError):
@@ -131,11 +135,21 @@ class BenchmarkRun:
     def record(self, result: StageResult) -> None:
         """Record a stage result (and, for an evaluation, its metrics)."""
         self.results[result.slot] = result
+        for listener in LISTENERS:
+            listener(result)
         reg = Registry(self.store)
         reg.add_stage(self.run_id, StageRecord(result.stage, result.slot, result.key,
                                                result.status, result.reason, result.seconds,
                                                result.inputs))
-        if result.stage == "evaluate":
+        if result.stage == "ingest":
+            reg.set_facts(self.run_id, dataset=result.ref["dataset"],
+                          fingerprint=result.ref["fingerprint"],
+                          calibrate_split=self.cfg.splits.calibrate,
+                          evaluate_split=self.cfg.splits.evaluate)
+        elif result.stage == "detect":
+            reg.set_facts(self.run_id, detector_keys={
+                s: r.key for s, r in self.results.items() if r.stage == "detect"})
+        elif result.stage == "evaluate":
             summary = json.loads((Path(result.ref["path"]) / "metrics_summary.json").read_text())
             reg.add_evaluation(self.run_id, str(result.ref["method"]), str(result.ref["preset"]),
                                str(result.ref["detections"]), result.key, summary,
@@ -145,13 +159,14 @@ class BenchmarkRun:
         """Run the data checks after a stage; raise :class:`CheckFailed` on offending rows."""
         if not self.cfg.report.checks:
             return
-        from lt3d.reports.checks import run_checks
+        from lt3d.reports.duck import run_checks
 
         t0 = time.perf_counter()
         results = run_checks(self.store)
-        failed = [c for c in results if c.rows > 0]
+        failed = [c for c in results if not c.passed]
         status = "failed" if failed else "passed"
-        reason = "; ".join(f"{c.name}: {c.rows} rows" for c in failed) or f"{len(results)} checks"
+        reason = "; ".join(f"{c.name}: {c.num_rows} rows" for c in failed) or (
+            f"{len(results)} checks")
         Registry(self.store).add_stage(self.run_id, StageRecord(
             "check", f"check:{stage}", None, status, reason, time.perf_counter() - t0, {}))
         if failed:
@@ -203,6 +218,7 @@ def run_steps(run: BenchmarkRun, steps: Sequence[Step], *,
     """Run steps in order in this process; ``scene_map`` fans per-scene work out if given."""
     for stage, group in group_by_stage(steps):
         for step in group:
+            t0 = time.perf_counter()
             if scene_map is not None and step.stage in SCENE_STAGES:
                 list_scenes, one_scene = SCENE_STAGES[step.stage]
                 up = {role: run.results[slot] for role, slot in step.needs.items()}
@@ -211,6 +227,7 @@ def run_steps(run: BenchmarkRun, steps: Sequence[Step], *,
                     list(scene_map(_SceneCall(one_scene, step, up, run.store), scenes))
                     step = replace(step, params={**step.params, "_fanned_out": True})
             result = run_step(step, run.results, run.store)
+            result = replace(result, seconds=time.perf_counter() - t0)  # with the scenes' time
             run.record(result)
             if on_result is not None:
                 on_result(result)

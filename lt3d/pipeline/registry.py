@@ -202,6 +202,23 @@ class Registry:
             con.execute("insert into run_metrics select * from new_metrics")
             con.unregister("new_metrics")
 
+    def set_facts(self, run_id: str, *, dataset: str | None = None,
+                  fingerprint: str | None = None, calibrate_split: str | None = None,
+                  evaluate_split: str | None = None,
+                  detector_keys: Mapping[str, str] | None = None) -> None:
+        """Record facts of a running run as they become known (the report reads them)."""
+        with self.write() as con:
+            con.execute(
+                "update runs set dataset = coalesce($ds, dataset),"
+                " fingerprint = coalesce($fp, fingerprint),"
+                " calibrate_split = coalesce($cs, calibrate_split),"
+                " evaluate_split = coalesce($es, evaluate_split),"
+                " detector_keys = coalesce($dk, detector_keys) where run_id = $id",
+                {"id": run_id, "ds": dataset, "fp": fingerprint, "cs": calibrate_split,
+                 "es": evaluate_split,
+                 "dk": json.dumps(dict(detector_keys), sort_keys=True) if detector_keys else None},
+            )
+
     def finish_run(self, run_id: str, status: str, *, dataset: str | None = None,
                    fingerprint: str | None = None, calibrate_split: str | None = None,
                    evaluate_split: str | None = None,

@@ -1,0 +1,62 @@
+"""The tasks every stage flow uses: one stage call, and one scene of a fanned-out stage."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+
+from prefect import get_run_logger, task
+from prefect.cache_policies import NO_CACHE
+from prefect.futures import wait
+from prefect.utilities.annotations import unmapped
+
+from lt3d.io.store import Store
+from lt3d.pipeline.stages import SCENE_STAGES, StageResult, Step, run_step
+
+Results = Mapping[str, StageResult]
+
+
+@task(name="stage", cache_policy=NO_CACHE, task_run_name="{step.slot}")
+def stage_task(step: Step, upstream: Results, store: str) -> StageResult:
+    """Run one step; log its status and reason."""
+    result = run_step(step, upstream, Store(store))
+    get_run_logger().info(
+        "%s: %s in %.2f s (%s)", step.slot, result.status, result.seconds, result.reason
+    )
+    return result
+
+
+@task(name="scenes", cache_policy=NO_CACHE, task_run_name="{step.slot}: scenes")
+def scenes_task(step: Step, upstream: Results, store: str) -> list[str]:
+    """The scenes a fanned-out step still has to compute."""
+    return SCENE_STAGES[step.stage][0](step, upstream, Store(store))
+
+
+@task(name="scene", cache_policy=NO_CACHE, retries=1, task_run_name="{step.slot}: {scene}")
+def scene_task(step: Step, upstream: Results, scene: str, store: str) -> str:
+    """Compute one scene of a fanned-out step into its staging area (retried once: I/O)."""
+    return SCENE_STAGES[step.stage][1](step, upstream, scene, Store(store))
+
+
+def run_steps(
+    steps: Sequence[Step], upstream: Results, store: str, fan_out: bool = False
+) -> dict[str, StageResult]:
+    """Run a stage's steps as tasks on the flow's task runner; scenes fan out if asked."""
+    done: dict[str, StageResult] = {}
+    for step in steps:
+        t0 = time.perf_counter()
+        up = {role: {**upstream, **done}[slot] for role, slot in step.needs.items()}
+        if fan_out and step.stage in SCENE_STAGES:
+            scenes = scenes_task(step, up, store)
+            if scenes:
+                futures = scene_task.map(unmapped(step), unmapped(up), scenes, unmapped(store))
+                wait(futures)
+                for f in futures:
+                    f.result()
+                step = Step(step.stage, step.slot, step.needs, {**step.params, "_fanned_out": True})
+        result = stage_task(
+            step, {s: r for s, r in {**upstream, **done}.items() if s in step.needs.values()}, store
+        )
+        done[step.slot] = replace(result, seconds=time.perf_counter() - t0)  # with the scenes
+    return done

@@ -1,0 +1,74 @@
+"""The benchmark flow: every stage of a config's plan as a subflow, recorded in the registry."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from prefect import flow, get_run_logger
+
+from flows.calibrate import calibrate_flow
+from flows.detect import detect_flow
+from flows.evaluate import evaluate_flow
+from flows.fuse import fuse_flow
+from flows.ingest import ingest_flow
+from flows.report import report_flow
+from lt3d.config import load_config, parse_config
+from lt3d.io.store import Store
+from lt3d.pipeline.benchmark import BenchmarkRun, group_by_stage
+
+STAGE_FLOWS: dict[str, Any] = {
+    "ingest": ingest_flow,
+    "detect": detect_flow,
+    "calibrate": calibrate_flow,
+    "fuse": fuse_flow,
+    "evaluate": evaluate_flow,
+    "report": report_flow,
+}
+FANNED_OUT = ("ingest", "detect", "fuse")
+
+
+def task_runner(dask_address: str | None) -> Any:
+    """The task runner of the fanned-out stages: Dask at ``dask_address``, else threads."""
+    if dask_address:
+        from prefect_dask.task_runners import DaskTaskRunner
+
+        return DaskTaskRunner(address=dask_address)
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    return ThreadPoolTaskRunner(max_workers=1)
+
+
+@flow(name="benchmark", validate_parameters=False)
+def benchmark_flow(
+    config: str = "synth",
+    store: str = "data",
+    config_text: str | None = None,
+    dask_address: str | None = None,
+    run_id: str | None = None,
+) -> str:
+    """Run a benchmark config (a shipped name or a TOML path); return the run id.
+
+    ``config_text`` (the TOML itself) wins over ``config`` when given, so a deployment runs
+    the config as it was when served. ``dask_address`` fans ingestion, detection and fusion out
+    per scene on that Dask scheduler (the workers must share the store's file system).
+    """
+    logger = get_run_logger()
+    cfg = parse_config(config_text, config) if config_text else load_config(config)
+    run = BenchmarkRun.start(cfg, Store(store), run_id)
+    logger.info("run %s of %s (%s)", run.run_id, cfg.name, cfg.config_hash())
+    try:
+        for stage, steps in group_by_stage(run.steps()):
+            sub = STAGE_FLOWS[stage]
+            if stage in FANNED_OUT and dask_address:
+                sub = sub.with_options(task_runner=task_runner(dask_address))
+            done = sub(steps, dict(run.results), store, fan_out=bool(dask_address))
+            for step in steps:
+                run.record(done[step.slot])
+            run.check(stage)
+    except BaseException as exc:
+        run.finish(exc)
+        raise
+    run.finish()
+    for row in run.table():
+        logger.info("%s", row)
+    return run.run_id

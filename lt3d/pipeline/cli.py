@@ -1,0 +1,320 @@
+"""Commands ``benchmark``, ``serve`` and ``runs`` (the main CLI mounts them).
+
+``lt3d benchmark`` runs the benchmark flow (Prefect, a temporary local server unless
+``PREFECT_API_URL`` names one), or with ``--no-prefect`` the same stage functions in-process.
+This module is the one place in ``lt3d`` that launches the flows (an import-linter exception).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from lt3d.errors import LT3DError
+
+app = typer.Typer(help="Benchmark runs.", no_args_is_help=True, pretty_exceptions_enable=False)
+runs_app = typer.Typer(help="The run registry: list, show and compare benchmark runs.",
+                       no_args_is_help=True, pretty_exceptions_enable=False)
+console = Console()
+err_console = Console(stderr=True)
+
+StoreOpt = Annotated[
+    Path | None,
+    typer.Option("--store", help="Store root (default: $LT3D_STORE, else ./data)."),
+]
+HEADLINE = ("All", "Many", "Medium", "Few", "mAP_H LCA1", "mAP_H LCA2", "NDS")
+
+
+def _fail(exc: Exception) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    return typer.Exit(code=2)
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return "nan" if v != v else f"{100 * v:.1f}" if digits == 1 else f"{v:.{digits}f}"
+    return str(v)
+
+
+def method_table(rows: list[dict[str, Any]], title: str) -> Table:
+    """The method table (mAP figures in percent)."""
+    t = Table(title=title, title_justify="left")
+    t.add_column("method")
+    for c in HEADLINE:
+        t.add_column(c.replace("mAP_H ", "mAP_H@"), justify="right")
+    for r in rows:
+        t.add_row(str(r["method"]), *[_fmt(r.get(c), 1) for c in HEADLINE])
+    return t
+
+
+def stage_table(stages: list[dict[str, Any]], title: str) -> Table:
+    """Per stage: slot, status, seconds and reason."""
+    t = Table(title=title, title_justify="left")
+    for c, j in (("stage", "left"), ("status", "left"), ("s", "right"), ("why", "left")):
+        t.add_column(c, justify=j)  # type: ignore[arg-type]
+    for s in stages:
+        status = str(s["status"])
+        style = "green" if status == "cached" else "yellow" if status != "failed" else "red"
+        t.add_row(str(s["slot"]), f"[{style}]{status}[/]", f"{float(s['seconds']):.2f}",
+                  str(s["reason"]))
+    return t
+
+
+@contextmanager
+def _progress(total: int) -> Iterator[None]:
+    """A progress bar over the plan's steps, fed by the run's stage records."""
+    from lt3d.pipeline import benchmark as bm
+
+    progress = Progress(TextColumn("[bold]{task.description:<30}"), BarColumn(),
+                        MofNCompleteColumn(), TimeElapsedColumn(), console=err_console,
+                        transient=False, disable=not err_console.is_terminal)
+    task = progress.add_task("benchmark", total=total)
+
+    def listener(result: Any) -> None:
+        progress.update(task, advance=1, description=f"{result.slot} ({result.status})")
+
+    bm.LISTENERS.append(listener)
+    try:
+        with progress:
+            yield
+    finally:
+        bm.LISTENERS.remove(listener)
+
+
+@contextmanager
+def _dask(task_runner: str, workers: int, address: str | None) -> Iterator[str | None]:
+    """The Dask scheduler address: the given one, or a local cluster of ``workers`` processes."""
+    if task_runner != "dask":
+        if address:
+            raise LT3DError("--dask-address needs --task-runner dask")
+        yield None
+        return
+    from contextlib import ExitStack
+
+    from lt3d.runtime import local_prefect_server
+
+    with ExitStack() as stack:
+        if not os.environ.get("PREFECT_API_URL"):
+            # Tasks on Dask workers report to the Prefect API: one server for all processes
+            # (else each worker would start its own temporary one).
+            url = stack.enter_context(local_prefect_server(
+                Path(os.environ["PREFECT_HOME"]) / "server"))
+            os.environ["PREFECT_API_URL"] = url
+            stack.callback(os.environ.pop, "PREFECT_API_URL", None)
+        if address:
+            yield address
+            return
+        yield stack.enter_context(_local_cluster(workers))
+
+
+@contextmanager
+def _local_cluster(workers: int) -> Iterator[str]:
+    from distributed import LocalCluster
+
+    cluster = LocalCluster(  # type: ignore[no-untyped-call]
+        n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    with cluster:
+        yield str(cluster.scheduler_address)
+
+
+@app.command()
+def benchmark(
+    config: Annotated[str, typer.Argument(help="A shipped config name or a TOML file.")] = "synth",
+    store: StoreOpt = None,
+    no_prefect: Annotated[bool, typer.Option(
+        "--no-prefect", help="Run the stage functions in-process, without Prefect.")] = False,
+    task_runner: Annotated[str, typer.Option(
+        help="threads (default) or dask: fan ingestion, detection and fusion out per scene."
+    )] = "threads",
+    workers: Annotated[int, typer.Option(help="Workers of the local Dask cluster.")] = 2,
+    dask_address: Annotated[str | None, typer.Option(
+        help="An existing Dask scheduler (tcp://host:8786); its workers must see the store."
+    )] = None,
+) -> None:
+    """Run a benchmark config: ingest, detect, calibrate, fuse, evaluate, report."""
+    from lt3d.config import load_config
+    from lt3d.io.store import Store
+    from lt3d.pipeline.benchmark import plan
+    from lt3d.pipeline.registry import Registry
+    from lt3d.runtime import configure_prefect
+
+    st = Store(store)
+    try:
+        cfg = load_config(config)
+        if task_runner not in ("threads", "dask"):
+            raise LT3DError(f"expected --task-runner threads or dask, got {task_runner!r}")
+        if no_prefect and task_runner == "dask":
+            raise LT3DError("--task-runner dask runs through Prefect; drop --no-prefect")
+        t0 = time.perf_counter()
+        if not no_prefect:
+            configure_prefect(st.root)
+        with _progress(len(plan(cfg))), _dask(task_runner, workers, dask_address) as addr:
+            if no_prefect:
+                from lt3d.pipeline.benchmark import run_benchmark
+
+                run_id = run_benchmark(cfg, st).run_id
+            else:
+                from flows.benchmark import benchmark_flow
+
+                # Workers may run elsewhere: hand them the store as an absolute path.
+                run_id = benchmark_flow(config=str(config), store=str(st.root.resolve()),
+                                        dask_address=addr)
+        wall = time.perf_counter() - t0
+        info = Registry(st).run(run_id)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    _print_run(info, st, wall)
+
+
+def _rows(info: dict[str, Any], st: Any) -> list[dict[str, Any]]:
+    from lt3d.pipeline.stages import headline
+
+    cfg = json.loads(info["config_json"])
+    preset = cfg["evaluation"]["presets"][0]
+    order = {m: i for i, m in enumerate(cfg["fusion"]["methods"])}
+    rows = []
+    for m in info["methods"]:
+        if m["preset"] != preset:
+            continue
+        path = Path(st.root) / "evaluations" / m["evaluation_key"] / "metrics_summary.json"
+        rows.append({"method": m["method"], **headline(json.loads(path.read_text()))})
+    return sorted(rows, key=lambda r: order.get(r["method"], 99))
+
+
+def _print_run(info: dict[str, Any], st: Any, wall: float | None = None) -> None:
+    stages = [s for s in info["stages"]]
+    console.print(stage_table(stages, f"run {info['run_id']} ({info['config_name']}, config "
+                                      f"{info['config_hash']}): stages"))
+    computed = sum(1 for s in stages if s["status"] not in ("cached", "passed"))
+    cached = sum(1 for s in stages if s["status"] == "cached")
+    console.print(f"{computed} stages computed, {cached} from the cache"
+                  + (f"; wall time {wall:.1f} s" if wall is not None else ""))
+    cfg = json.loads(info["config_json"])
+    console.print(method_table(_rows(info, st), f"methods on {info['dataset']} "
+                               f"{info['evaluate_split']} (preset "
+                               f"{cfg['evaluation']['presets'][0]}; mAP in %)"))
+    if info.get("report_path"):
+        console.print(f"report: {info['report_path']}")
+
+
+@app.command()
+def serve(
+    config: Annotated[str, typer.Argument(help="A shipped config name or a TOML file.")],
+    cron: Annotated[str, typer.Option(help="Cron schedule, e.g. '0 3 * * *'.")],
+    store: StoreOpt = None,
+    name: Annotated[str | None, typer.Option(help="Deployment name (default: config name).")
+                    ] = None,
+) -> None:
+    """Serve the benchmark flow as a scheduled deployment on a Prefect server.
+
+    Needs ``PREFECT_API_URL`` pointing at a running server (``prefect server start``); serves
+    until interrupted.
+    """
+    from lt3d.config import config_source, parse_config
+    from lt3d.io.store import Store
+    from lt3d.runtime import configure_prefect
+
+    st = Store(store)
+    try:
+        text, origin = config_source(config)
+        cfg = parse_config(text, origin)
+        if not os.environ.get("PREFECT_API_URL"):
+            raise LT3DError("expected PREFECT_API_URL to name a running Prefect server "
+                            "(start one with `prefect server start`; see the README)")
+        configure_prefect(st.root)
+        from flows.serve import serve_benchmark
+
+        serve_benchmark(cfg.name if name is None else name, config, text,
+                        str(st.root.resolve()), cron)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+
+
+@runs_app.command("ls")
+def runs_ls(store: StoreOpt = None,
+            limit: Annotated[int, typer.Option(help="Newest N runs.")] = 20) -> None:
+    """List the runs, newest first."""
+    from lt3d.pipeline.registry import Registry
+
+    rows = Registry(store).runs(limit).to_pylist()
+    t = Table(title=f"runs ({len(rows)} shown)", title_justify="left")
+    for c in ("run_id", "config", "hash", "status", "started", "s", "code"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r["run_id"], r["config_name"], r["config_hash"], r["status"],
+                  str(r["started_at"])[:19], _fmt(r["seconds"], 1).replace(".0", "")
+                  if r["seconds"] is None else f"{r['seconds']:.1f}", r["code_version"])
+    console.print(t)
+
+
+@runs_app.command("show")
+def runs_show(run: Annotated[str, typer.Argument(help="Run id, prefix, latest or latest~N.")],
+              store: StoreOpt = None) -> None:
+    """A run's stages (status, time, why) and its method table."""
+    from lt3d.io.store import Store
+    from lt3d.pipeline.registry import Registry
+
+    st = Store(store)
+    try:
+        info = Registry(st).run(run)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    console.print(f"run {info['run_id']}: {info['status']}, code {info['code_version']}, "
+                  f"detectors {info['detector_keys']}")
+    if info.get("error"):
+        console.print(f"[red]error:[/] {info['error']}")
+    _print_run(info, st)
+
+
+@runs_app.command("compare")
+def runs_compare(
+    a: Annotated[str, typer.Argument(help="The baseline run.")],
+    b: Annotated[str, typer.Argument(help="The run compared with it.")],
+    store: StoreOpt = None,
+    threshold: Annotated[float, typer.Option(help="A drop larger than this is a regression.")
+                         ] = 0.01,
+    preset: Annotated[str | None, typer.Option(help="Only this evaluation preset.")] = None,
+    all_rows: Annotated[bool, typer.Option("--all", help="Print every delta.")] = False,
+) -> None:
+    """Per-class deltas of run B against run A; exit 1 when any regression is found."""
+    from lt3d.pipeline.registry import Registry, compare_runs
+
+    try:
+        rows = compare_runs(Registry(store), a, b, threshold).to_pylist()
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    if preset:
+        rows = [r for r in rows if r["preset"] == preset]
+    regressions = [r for r in rows if r["regression"]]
+    changed = [r for r in rows if r["delta"] is not None and r["delta"] != 0]
+    shown = rows if all_rows else (regressions or changed)
+    t = Table(title=f"{b} vs {a}: {len(regressions)} regressions beyond {threshold}, "
+                    f"{len(changed)} changed values of {len(rows)}", title_justify="left")
+    for c in ("method", "preset", "metric", "class / group", "lca", "A", "B", "delta", ""):
+        t.add_column(c)
+    for r in shown[:200]:
+        t.add_row(r["method"], r["preset"], r["metric"],
+                  str(r["class_name"] or r["group_name"] or "(all)"), _fmt(r["lca"]),
+                  _fmt(r["value_a"], 4), _fmt(r["value_b"], 4), _fmt(r["delta"], 4),
+                  "[red]REGRESSION[/]" if r["regression"] else "")
+    console.print(t)
+    if regressions:
+        raise typer.Exit(code=1)
+
+
+def main() -> None:  # pragma: no cover - for `python -m lt3d.pipeline.cli`
+    """Run the commands standalone."""
+    sys.exit(app())

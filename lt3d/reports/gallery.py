@@ -1,0 +1,384 @@
+"""The report's gallery: samples where fusion changed a LiDAR detection, drawn in image and BEV.
+
+Events. A fused entry keeps the LiDAR table's rows (less the deleted ones) with their boxes
+unchanged, so each LiDAR row is found in the fused table by its sample and box (centre and
+size). A LiDAR row is
+
+* ``relabelled`` when its fused class differs from its LiDAR class;
+* ``dropped`` when it has no fused row (a score gate, or MMF's filter deleted it);
+* ``suppressed`` when its fused score is at most :data:`SUPPRESS_RATIO` times its LiDAR score
+  (from a LiDAR score of at least :data:`MIN_SCORE`).
+
+Choice. Per (method, kind), events are ordered by decreasing LiDAR score (then sample token and
+detection index); the examples are taken round-robin over relabelled, dropped, suppressed and the
+methods, at most one per sample, up to ``max_examples``: the same inputs give the same examples.
+
+Drawing. The camera image is the one the event box projects into with the largest area. 3D boxes
+(GT, LiDAR, fused) are drawn as their projected 2D boxes (:mod:`lt3d.geometry.camera`, ``clip``
+rule with the hull cut to the image: the boxes late fusion compares with the 2D detections),
+with the 2D detections of that image; LiDAR and 2D boxes under :data:`MIN_SCORE` are not drawn.
+A fused box is its LiDAR box, so the fused boxes drawn are the ones fusion changed in the
+sample: the example's and the method's other events there, labelled with what changed. The BEV is a
+top-down view of the ego frame at the sample's LIDAR_TOP key frame (x forward, y left).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from lt3d.geometry.boxes import Boxes3D
+from lt3d.geometry.camera import PinholeCamera
+from lt3d.geometry.se3 import SE3
+from lt3d.io.schemas import BOX_FIELDS
+from lt3d.reports import plots
+from lt3d.typing import NDArrayF64, NDArrayI64
+
+KINDS = ("relabelled", "dropped", "suppressed")
+SUPPRESS_RATIO = 0.5
+MIN_SCORE = 0.3
+IMAGE_WIDTH_PX = 640
+_JOIN_KEYS = ["sample_token", "tx_m", "ty_m", "tz_m", "length_m", "width_m", "height_m"]
+#: Footprint corners (bottom face, front edge first) in lt3d.geometry.boxes corner order.
+_FOOTPRINT = [3, 2, 6, 7]
+
+
+@dataclass(frozen=True)
+class FusedMethod:
+    """One fused method's tables.
+
+    Attributes:
+        method: the method's name in the run.
+        fused: its detections (``detections_3d``).
+        camera_2d: the 2D detections it fused (``detections_2d``), or None (e.g. ``mmf``).
+    """
+
+    method: str
+    fused: pa.Table
+    camera_2d: pa.Table | None
+
+
+@dataclass(frozen=True)
+class Event:
+    """A LiDAR detection that fusion changed.
+
+    Attributes:
+        method: the fused method.
+        kind: one of :data:`KINDS`.
+        sample_token: the sample.
+        lidar_row: the row in the LiDAR table.
+        lidar_class: the LiDAR class.
+        lidar_score: the LiDAR score.
+        fused_class: the fused class (None when dropped).
+        fused_score: the fused score (NaN when dropped).
+    """
+
+    method: str
+    kind: str
+    sample_token: str
+    lidar_row: int
+    lidar_class: str
+    lidar_score: float
+    fused_class: str | None
+    fused_score: float
+
+    def short(self) -> str:
+        """A short label: ``lidar class -> fused class`` (or ``removed``)."""
+        if self.kind == "dropped":
+            return f"{self.lidar_class}: removed"
+        if self.kind == "suppressed":
+            return f"{self.lidar_class} {self.lidar_score:.2f}->{self.fused_score:.2f}"
+        return f"{self.lidar_class}->{self.fused_class}"
+
+    def describe(self) -> str:
+        """One line: what fusion did to the box."""
+        head = f"LiDAR {self.lidar_class} {self.lidar_score:.2f}"
+        if self.kind == "dropped":
+            return f"{head} -> removed by {self.method}"
+        return f"{head} -> {self.method} {self.fused_class} {self.fused_score:.2f}"
+
+
+@dataclass(frozen=True)
+class Example:
+    """A gallery example.
+
+    Attributes:
+        event: the event shown.
+        caption: the caption (what is drawn and what changed).
+        camera_png: the camera image with boxes, or None (the box is in no camera image).
+        bev_png: the BEV plot.
+        channel: the camera channel shown.
+    """
+
+    event: Event
+    caption: str
+    camera_png: bytes | None
+    bev_png: bytes
+    channel: str | None
+
+
+def find_events(method: str, lidar: pa.Table, fused: pa.Table) -> list[Event]:
+    """Every LiDAR row that ``fused`` relabelled, dropped or suppressed (module docstring)."""
+    left = lidar.select([*_JOIN_KEYS, "class_name", "score"]).append_column(
+        "_row", pa.array(np.arange(lidar.num_rows, dtype=np.int64)))
+    right = fused.select([*_JOIN_KEYS, "class_name", "score"]).rename_columns(
+        [*_JOIN_KEYS, "fused_class", "fused_score"])
+    joined = left.join(right, _JOIN_KEYS, join_type="left outer").sort_by("_row")
+    rows = joined.column("_row").to_numpy()
+    score = joined.column("score").to_numpy()
+    fscore = joined.column("fused_score").to_numpy(zero_copy_only=False).astype(np.float64)
+    cls = np.asarray(joined.column("class_name").to_pylist(), dtype=object)
+    fcls = np.asarray(joined.column("fused_class").to_pylist(), dtype=object)
+    dropped = np.isnan(fscore)
+    relabelled = ~dropped & (fcls != cls)
+    suppressed = (~dropped & ~relabelled & (score >= MIN_SCORE)
+                  & (fscore <= SUPPRESS_RATIO * score))
+    tokens = joined.column("sample_token").to_pylist()
+    out: list[Event] = []
+    for kind, mask in (("relabelled", relabelled), ("dropped", dropped),
+                       ("suppressed", suppressed)):
+        for i in np.nonzero(mask)[0]:
+            out.append(Event(method, kind, str(tokens[i]), int(rows[i]), str(cls[i]),
+                             float(score[i]), None if dropped[i] else str(fcls[i]),
+                             float(fscore[i])))
+    return out
+
+
+def choose(events: Sequence[Event], max_examples: int) -> list[Event]:
+    """Up to ``max_examples`` events, one per sample, round-robin over kind and method."""
+    queues: dict[tuple[str, str], list[Event]] = {}
+    methods = sorted({e.method for e in events})
+    for kind in KINDS:
+        for m in methods:
+            q = [e for e in events if e.kind == kind and e.method == m]
+            q.sort(key=lambda e: (-e.lidar_score, e.sample_token, e.lidar_row))
+            if q:
+                queues[(kind, m)] = q
+    chosen: list[Event] = []
+    used: set[str] = set()
+    while len(chosen) < max_examples and any(queues.values()):
+        for q in queues.values():
+            while q and q[0].sample_token in used:
+                q.pop(0)
+            if q and len(chosen) < max_examples:
+                e = q.pop(0)
+                chosen.append(e)
+                used.add(e.sample_token)
+    return chosen
+
+
+def _rows(table: pa.Table, column: str, value: str) -> pa.Table:
+    return table.filter(pc.field(column) == value)
+
+
+def _boxes(table: pa.Table) -> Boxes3D:
+    if table.num_rows == 0:
+        return Boxes3D.empty()
+    return Boxes3D.from_columns({f: table.column(f).to_numpy() for f in BOX_FIELDS})
+
+
+def _bgr(hex_colour: str) -> tuple[int, int, int]:
+    h = hex_colour.lstrip("#")
+    r, g, b = (int(h[i:i + 2], 16) for i in (0, 2, 4))
+    return (b, g, r)
+
+
+def _pick_camera(box: Boxes3D, cams: pa.Table) -> int | None:
+    """Row of ``cams`` whose image shows the box with the largest area (None: no camera)."""
+    best, best_area = None, 0.0
+    for i, row in enumerate(cams.to_pylist()):
+        proj = PinholeCamera.from_sensor_row(row).project_boxes(box, hull=True)
+        if proj.valid[0]:
+            x1, y1, x2, y2 = proj.xyxy[0]
+            area = float((x2 - x1) * (y2 - y1))
+            if area > best_area:
+                best, best_area = i, area
+    return best
+
+
+def _label(img: cv2.typing.MatLike, text: str, x: int, y: int, colour: tuple[int, int, int],
+           scale: float = 0.4) -> None:
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    y = max(y, th + 2)
+    x = min(max(x, 0), img.shape[1] - tw - 2)
+    cv2.rectangle(img, (x, y - th - 3), (x + tw + 2, y + base - 1), colour, cv2.FILLED)
+    cv2.putText(img, text, (x + 1, y - 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1,
+                cv2.LINE_AA)
+
+
+def _draw_rects(img: cv2.typing.MatLike, xyxy: NDArrayF64, scale: float, colour: str,
+                labels: Sequence[str] | None, thickness: int = 1, below: bool = False) -> None:
+    bgr = _bgr(colour)
+    for i, (x1, y1, x2, y2) in enumerate(xyxy):
+        if not np.isfinite(x1):
+            continue
+        p1 = (round(x1 * scale), round(y1 * scale))
+        p2 = (round(x2 * scale), round(y2 * scale))
+        cv2.rectangle(img, p1, p2, bgr, thickness, cv2.LINE_AA)
+        if labels is not None and labels[i]:
+            _label(img, labels[i], p1[0], p2[1] + 12 if below else p1[1] - 1, bgr)
+
+
+def _legend(img: cv2.typing.MatLike, items: Sequence[tuple[str, str]]) -> cv2.typing.MatLike:
+    strip = np.full((24, img.shape[1], 3), 255, dtype=np.uint8)
+    x = 6
+    for text, colour in items:
+        cv2.rectangle(strip, (x, 7), (x + 16, 17), _bgr(colour), 2)
+        cv2.putText(strip, text, (x + 21, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+        x += 30 + cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]
+    return np.vstack([img, strip])
+
+
+def _camera_png(event: Event, others: Sequence[Event], cam_row: dict[str, object],
+                dataroot: Path, gt: pa.Table, gt_cls: list[str], lidar: pa.Table,
+                camera_2d: pa.Table | None) -> tuple[bytes | None, str]:
+    """The image with the boxes drawn, or None and why.
+
+    ``lidar`` holds the sample's LiDAR rows; the events' ``lidar_row`` index it. Fused boxes
+    are the LiDAR boxes, so only those that fusion changed (``others``, and the example) are
+    drawn in the fused colours.
+    """
+    path = dataroot / str(cam_row["file_path"])
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        return None, f"image {path} could not be read"
+    cam = PinholeCamera.from_sensor_row(cam_row)
+    scale = IMAGE_WIDTH_PX / cam.width_px
+    img = cv2.resize(img, (IMAGE_WIDTH_PX, round(cam.height_px * scale)),
+                     interpolation=cv2.INTER_AREA)
+    colours = plots.BOX_COLOURS
+    if camera_2d is not None:
+        dets = _rows(camera_2d, "sample_data_token", str(cam_row["sample_data_token"]))
+        dets = dets.filter(pc.field("score") >= MIN_SCORE)
+        xyxy = np.column_stack([dets.column(c).to_numpy() for c in
+                                ("x1_px", "y1_px", "x2_px", "y2_px")]).reshape(-1, 4)
+        _draw_rects(img, xyxy, scale, colours["camera_2d"],
+                    [f"2D {c}" for c in dets.column("class_name").to_pylist()], below=True)
+    _draw_rects(img, cam.project_boxes(_boxes(gt), hull=True).xyxy, scale, colours["gt"],
+                [f"GT {c}" for c in gt_cls], thickness=3)
+    kept = lidar.filter(pc.field("score") >= MIN_SCORE)
+    _draw_rects(img, cam.project_boxes(_boxes(kept), hull=True).xyxy, scale, colours["lidar"],
+                None)
+    for evs, colour, thick, labels in ((others, colours["fused"], 2, [e.short() for e in others]),
+                                       ([event], colours["event"], 3, [event.describe()])):
+        rows = pa.array([e.lidar_row for e in evs], pa.int64())
+        _draw_rects(img, cam.project_boxes(_boxes(lidar.take(rows)), hull=True).xyxy, scale,
+                    colour, labels, thickness=thick)
+    items = [("GT", colours["gt"]), (f"LiDAR >= {MIN_SCORE}", colours["lidar"])]
+    if camera_2d is not None:
+        items.append((f"2D >= {MIN_SCORE}", colours["camera_2d"]))
+    items += [(f"other changes by {event.method}", colours["fused"]),
+              ("this example", colours["event"])]
+    img = _legend(img, items)
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
+        return None, "the image could not be encoded"
+    return buf.tobytes(), ""
+
+
+def _footprints(boxes: Boxes3D, ego_SE3_global: SE3) -> NDArrayF64:
+    """(N, 4, 2) footprints in the ego frame."""
+    if len(boxes) == 0:
+        return np.zeros((0, 4, 2))
+    return boxes.transform(ego_SE3_global).corners()[:, _FOOTPRINT, :2]
+
+
+def _bev_png(event: Event, others: Sequence[Event], sample: dict[str, object], gt: pa.Table,
+             gt_cls: list[str], lidar: pa.Table) -> bytes:
+    ego_SE3_global = SE3.from_columns(sample, "ego").inverse()
+    event_xy = _footprints(_boxes(lidar.slice(event.lidar_row, 1)), ego_SE3_global)[0]
+    centre = event_xy.mean(axis=0)
+    items: list[plots.BevBox] = []
+    for xy, c in zip(_footprints(_boxes(gt), ego_SE3_global), gt_cls, strict=True):
+        near = float(np.hypot(*(xy.mean(axis=0) - centre))) < 10.0
+        items.append((xy, "gt", f"GT {c}" if near else ""))
+    kept = lidar.filter(pc.field("score") >= MIN_SCORE)
+    items += [(xy, "lidar", "") for xy in _footprints(_boxes(kept), ego_SE3_global)]
+    rows = pa.array([e.lidar_row for e in others], pa.int64())
+    items += [(xy, "fused", "")
+              for xy in _footprints(_boxes(lidar.take(rows)), ego_SE3_global)]
+    items.append((event_xy, "event", event.describe()))
+    half = float(np.clip(np.abs(centre).max() + 10.0, 20.0, 60.0))
+    return plots.bev(items, f"{event.kind}: {event.describe()}", half_range_m=half,
+                     focus_xy=(float(centre[0]), float(centre[1])))
+
+
+def _nearest_gt(event_xyz: NDArrayF64, gt: pa.Table, gt_cls: list[str]) -> str:
+    if gt.num_rows == 0:
+        return "no GT in the sample"
+    xy = np.column_stack([gt.column("tx_m").to_numpy(), gt.column("ty_m").to_numpy()])
+    d = np.hypot(xy[:, 0] - event_xyz[0], xy[:, 1] - event_xyz[1])
+    i = int(np.argmin(d))
+    return f"nearest GT: {gt_cls[i]} at {d[i]:.1f} m"
+
+
+def build_gallery(
+    lidar: pa.Table,
+    fused_methods: Sequence[FusedMethod],
+    samples: pa.Table,
+    sensors: pa.Table,
+    annotations: pa.Table,
+    gt_class_column: str,
+    dataroot: Path,
+    max_examples: int = 6,
+) -> list[Example]:
+    """The gallery examples (module docstring).
+
+    Args:
+        lidar: the LiDAR detections the methods fused.
+        fused_methods: the fused methods' tables.
+        samples: the dataset's ``samples`` table (ego poses).
+        sensors: the dataset's ``sensors`` table (camera rows are used).
+        annotations: the dataset's ``annotations`` table.
+        gt_class_column: the annotations' class column of the detections' taxonomy.
+        dataroot: the dataset root the image paths are relative to.
+        max_examples: the most examples.
+    """
+    events = [e for m in fused_methods for e in find_events(m.method, lidar, m.fused)]
+    by_method = {m.method: m for m in fused_methods}
+    cams_all = sensors.filter(pc.field("camera_intrinsic").is_valid())
+    lidar_tokens = np.asarray(lidar.column("sample_token").to_pylist(), dtype=object)
+    out: list[Example] = []
+    for event in choose(events, max_examples):
+        m = by_method[event.method]
+        tok = event.sample_token
+        lid = _rows(lidar, "sample_token", tok)
+        gt = _rows(annotations, "sample_token", tok).filter(pc.field(gt_class_column).is_valid())
+        gt_cls = [str(c) for c in gt.column(gt_class_column).to_pylist()]
+        sample = _rows(samples, "sample_token", tok).to_pylist()[0]
+        # Rows of the events within the sample's LiDAR rows (filtering keeps the row order).
+        in_sample = np.nonzero(lidar_tokens == tok)[0]
+
+        def local(e: Event, in_sample: NDArrayI64 = in_sample) -> Event:
+            return replace(e, lidar_row=int(np.searchsorted(in_sample, e.lidar_row)))
+
+        ev = local(event)
+        others = [local(e) for e in events if e.method == event.method
+                  and e.sample_token == tok and e.lidar_row != event.lidar_row]
+        box = _boxes(lid.slice(ev.lidar_row, 1))
+        cams = _rows(cams_all, "sample_token", tok)
+        pick = _pick_camera(box, cams)
+        note = ""
+        png: bytes | None = None
+        channel: str | None = None
+        if pick is None:
+            note = "the box is in no camera image"
+        else:
+            row = cams.slice(pick, 1).to_pylist()[0]
+            channel = str(row["channel"])
+            png, note = _camera_png(ev, others, row, dataroot, gt, gt_cls, lid, m.camera_2d)
+        bev_png = _bev_png(ev, others, sample, gt, gt_cls, lid)
+        parts = [f"{event.kind} by {event.method}: {ev.describe()}",
+                 _nearest_gt(box.center_m[0], gt, gt_cls),
+                 f"sample {tok}" + (f", {channel}" if channel else "")]
+        if note:
+            parts.append(note)
+        out.append(Example(ev, "; ".join(parts) + ".", png, bev_png, channel))
+    return out
