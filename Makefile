@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.lt3d-installed
 STORE ?= data
 
-.PHONY: demo test lint typecheck unit bench-ingest clean
+.PHONY: demo test lint typecheck unit browser bench-ingest clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -13,24 +13,26 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
+# The main job: the shipped `synth` benchmark (synthetic world, simulated detectors) through the
+# Prefect flow; it ends with the method table and the report's path. A second `make demo`
+# takes everything from the cache.
 demo: $(STAMP)
-	$(BIN)/lt3d synth $(STORE)/synth --scenes 10 --samples-per-scene 20 --seed 0
-	$(BIN)/lt3d ingest nuscenes $(STORE)/synth --version v1.0-mini --name synth --store $(STORE)
-	$(BIN)/lt3d info synth --store $(STORE)
-	$(BIN)/lt3d detect sim-lidar --dataset synth --split mini_val --store $(STORE) --key-out $(STORE)/keys/sim-lidar
-	$(BIN)/lt3d evaluate "$$(cat $(STORE)/keys/sim-lidar)" --dataset synth --split mini_val --preset lt3d --out $(STORE)/eval/sim-lidar --store $(STORE)
-	$(BIN)/lt3d detect sim-camera-2d --dataset synth --split mini_val --store $(STORE) --key-out $(STORE)/keys/sim-camera-2d
-	$(BIN)/lt3d detect sim-camera-3d --dataset synth --split mini_val --store $(STORE) --key-out $(STORE)/keys/sim-camera-3d
-	$(BIN)/lt3d ablate --dataset synth --split mini_val --store $(STORE) --lidar "$$(cat $(STORE)/keys/sim-lidar)" --camera-2d "$$(cat $(STORE)/keys/sim-camera-2d)" --camera-3d "$$(cat $(STORE)/keys/sim-camera-3d)"
+	LT3D_LOG_LEVEL=WARNING $(BIN)/lt3d benchmark synth --store $(STORE)
 
 lint: $(STAMP)
-	$(BIN)/ruff check lt3d tests bench scripts
+	$(BIN)/ruff check lt3d flows tests bench scripts
 	$(BIN)/lint-imports
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-unit: $(STAMP)
+# The report test renders the HTML in headless Chromium: Debian's package, installed when absent
+# and possible (root with apt); otherwise that one test is skipped and says why.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
+	  && apt-get install -y -q chromium >/dev/null 2>&1 || echo "note: chromium not installed"; }
+
+unit: $(STAMP) browser
 	$(BIN)/pytest -n 2 -m "not slow and not reference"
 
 test: lint typecheck unit

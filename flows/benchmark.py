@@ -6,6 +6,7 @@ from typing import Any
 
 from prefect import flow, get_run_logger
 
+from flows.ablate import ablate_flow
 from flows.calibrate import calibrate_flow
 from flows.detect import detect_flow
 from flows.evaluate import evaluate_flow
@@ -22,6 +23,7 @@ STAGE_FLOWS: dict[str, Any] = {
     "calibrate": calibrate_flow,
     "fuse": fuse_flow,
     "evaluate": evaluate_flow,
+    "ablate": ablate_flow,
     "report": report_flow,
 }
 FANNED_OUT = ("ingest", "detect", "fuse")

@@ -137,6 +137,8 @@ class ReportConfig(BaseModel):
     model_config = _FROZEN
     enabled: bool = True
     checks: bool = True
+    ablation: bool = Field(default=False, description="also run the fusion ablation (needs all "
+                           "three detectors) and show it in the report")
 
 
 class BenchmarkConfig(BaseModel):
@@ -171,6 +173,9 @@ class BenchmarkConfig(BaseModel):
         for method in (*self.fusion.params, *self.fusion.grid):
             if method not in self.fusion.methods:
                 raise ValueError(f"fusion params/grid for {method!r}, not in fusion.methods")
+        if self.report.ablation and (self.detectors.camera_2d is None
+                                     or self.detectors.camera_3d is None):
+            raise ValueError("report.ablation needs detectors.camera_2d and camera_3d")
         if not self.evaluation.presets:
             raise ValueError("evaluation.presets: expected at least one preset")
         for preset in self.evaluation.presets:

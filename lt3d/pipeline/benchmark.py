@@ -27,7 +27,7 @@ from lt3d.pipeline.stages import SCENE_STAGES, StageResult, Step, run_step
 
 log = logging.getLogger(__name__)
 
-STAGE_ORDER = ("ingest", "detect", "calibrate", "fuse", "evaluate", "report")
+STAGE_ORDER = ("ingest", "detect", "calibrate", "fuse", "evaluate", "ablate", "report")
 _CAMERA_ROLE = {"late": "camera_2d", "mmf": "camera_3d"}
 
 
@@ -55,6 +55,8 @@ def plan(cfg: BenchmarkConfig, run_id: str = "") -> list[Step]:
     needed: list[tuple[str, str]] = []
     if cfg.fusion.calibrate:
         needed += [("lidar", cal), ("camera_2d", cal)]
+    if cfg.report.ablation:
+        roles_eval |= {"camera_2d", "camera_3d"}
     needed += [(r, ev) for r in ("lidar", "camera_2d", "camera_3d") if r in roles_eval]
     for role, split in dict.fromkeys(needed):
         det = getattr(cfg.detectors, role)
@@ -88,9 +90,16 @@ def plan(cfg: BenchmarkConfig, run_id: str = "") -> list[Step]:
             steps.append(Step("evaluate", slot, {"dataset": "ingest", **needs}, {
                 **common, "method": method, "preset": preset, "split": ev,
                 "breakdowns": list(cfg.evaluation.breakdowns)}))
+    report_needs = {s: s for s in evals}
+    if cfg.report.ablation:
+        steps.append(Step("ablate", "ablate", {
+            "dataset": "ingest", "lidar": f"detect:lidar:{ev}",
+            "camera_2d": f"detect:camera_2d:{ev}", "camera_3d": f"detect:camera_3d:{ev}"}, {
+            **common, "split": ev, "train_split": cfg.splits.train or cfg.splits.calibrate,
+            "grid": cfg.fusion.grid.get("mmlf") or {}}))
+        report_needs["ablation"] = "ablate"
     if cfg.report.enabled:
-        steps.append(Step("report", "report", {s: s for s in evals},
-                          {**common, "run_id": run_id}))
+        steps.append(Step("report", "report", report_needs, {**common, "run_id": run_id}))
     return steps
 
 

@@ -251,12 +251,13 @@ def runs_ls(store: StoreOpt = None,
 
     rows = Registry(store).runs(limit).to_pylist()
     t = Table(title=f"runs ({len(rows)} shown)", title_justify="left")
-    for c in ("run_id", "config", "hash", "status", "started", "s", "code"):
-        t.add_column(c)
+    t.add_column("run_id", no_wrap=True, min_width=24)
+    for c in ("config", "hash", "status", "started (UTC)", "s", "code"):
+        t.add_column(c, overflow="fold")
     for r in rows:
         t.add_row(r["run_id"], r["config_name"], r["config_hash"], r["status"],
-                  str(r["started_at"])[:19], _fmt(r["seconds"], 1).replace(".0", "")
-                  if r["seconds"] is None else f"{r['seconds']:.1f}", r["code_version"])
+                  str(r["started_at"])[:19], "-" if r["seconds"] is None else
+                  f"{r['seconds']:.1f}", r["code_version"])
     console.print(t)
 
 
@@ -311,6 +312,11 @@ def runs_compare(
                   _fmt(r["value_a"], 4), _fmt(r["value_b"], 4), _fmt(r["delta"], 4),
                   "[red]REGRESSION[/]" if r["regression"] else "")
     console.print(t)
+    for r in regressions:  # one plain line each, for the logs of a scheduled job
+        console.print(f"REGRESSION {r['method']} {r['preset']} {r['metric']} "
+                      f"{r['class_name'] or r['group_name'] or '(all)'} lca={_fmt(r['lca'])}: "
+                      f"{_fmt(r['value_a'], 4)} -> {_fmt(r['value_b'], 4)} "
+                      f"({_fmt(r['delta'], 4)})", highlight=False, soft_wrap=True)
     if regressions:
         raise typer.Exit(code=1)
 

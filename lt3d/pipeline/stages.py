@@ -43,7 +43,7 @@ log = logging.getLogger(__name__)
 
 #: Bumped when a stage's output for the same inputs changes.
 STAGE_VERSIONS = {"ingest": 1, "detect": 1, "calibrate": 1, "fuse": 1, "evaluate": 1,
-                  "report": 1}
+                  "ablate": 1, "report": 1}
 
 
 @dataclass(frozen=True)
@@ -410,6 +410,35 @@ def headline(summary: Mapping[str, Any]) -> dict[str, float | None]:
     return out
 
 
+# -- ablate ----------------------------------------------------------------------------------
+def ablate(step: Step, upstream: Upstream, store: Store) -> StageResult:
+    """The fusion ablation (LiDAR, +MMF, +MMLF, +calibration, +prior), as a JSON artifact.
+
+    Written to ``<store>/ablation/<key>.json``. Its calibrated MMLF rows are tuned on the
+    evaluated split itself, as the paper's ablation is.
+    """
+    from lt3d.fusion.ablate import ablate as run_ablation
+
+    t0 = time.perf_counter()
+    p = step.params
+    keys = {role: upstream[role].key for role in ("lidar", "camera_2d", "camera_3d")}
+    inputs = {**keys, "split": p["split"], "train_split": p["train_split"],
+              "grid": _hash(p.get("grid") or {}), "version": STAGE_VERSIONS["ablate"]}
+    key = f"ablation-{_hash(inputs)}"
+    path = store.root / "ablation" / f"{key}.json"
+    status = "cached"
+    if not path.is_file():
+        status = "computed"
+        rows = run_ablation(upstream["dataset"].ref["dataset"], str(p["split"]), keys["lidar"],
+                            keys["camera_2d"], keys["camera_3d"], store,
+                            train_split=str(p["train_split"]), grid=p.get("grid") or None)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:6]}")
+        tmp.write_text(json.dumps([r.as_dict() for r in rows], indent=2) + "\n")
+        os.replace(tmp, path)
+    return _result(step, store, p, key, status, t0, inputs, {"path": str(path)})
+
+
 # -- report ----------------------------------------------------------------------------------
 def report(step: Step, upstream: Upstream, store: Store) -> StageResult:
     """The HTML + Markdown report of the run's evaluations, in ``<store>/reports/<key>/``.
@@ -421,6 +450,8 @@ def report(step: Step, upstream: Upstream, store: Store) -> StageResult:
     evals = sorted((r.ref["method"], r.ref["preset"], r.key) for s, r in upstream.items()
                    if r.stage == "evaluate")
     inputs = {"evaluations": _hash(evals), "version": STAGE_VERSIONS["report"]}
+    if "ablation" in upstream:
+        inputs["ablation"] = upstream["ablation"].key
     for method, preset, key in evals:
         inputs[f"{method}/{preset}"] = key
     key = f"report-{_hash(inputs)}"
@@ -463,7 +494,7 @@ StageFn = Callable[[Step, Upstream, Store], StageResult]
 
 STAGES: dict[str, StageFn] = {
     "ingest": ingest, "detect": detect, "calibrate": calibrate, "fuse": fuse,
-    "evaluate": evaluate, "report": report,
+    "evaluate": evaluate, "ablate": ablate, "report": report,
 }
 #: Stages that can fan out per scene: (scenes still to compute, compute one scene).
 SCENE_STAGES: dict[str, tuple[Callable[[Step, Upstream, Store], list[str]],

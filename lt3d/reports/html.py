@@ -518,8 +518,15 @@ _ABLATION_KEYS = ("all", "many", "medium", "few", "map_h_lca1", "map_h_lca2", "n
 _ABLATION_ORDER = {"lidar-only": "LiDAR only", "mmf": "+ MMF", "mmlf": "+ MMLF"}
 
 
-def ablation_file(store: Store, run_id: str) -> Path:
-    """Where the report looks for a run's ablation: ``<store>/ablation/<run_id>.json``."""
+def ablation_file(store: Store, run_id: str, stages: Sequence[Mapping[str, Any]] = ()) -> Path:
+    """Where the report looks for a run's ablation.
+
+    The artifact of the run's ``ablate`` stage (``<store>/ablation/<key>.json``) when it has
+    one, else ``<store>/ablation/<run_id>.json`` (``lt3d ablate --out``).
+    """
+    for s in stages:
+        if s.get("stage") == "ablate" and s.get("key"):
+            return store.root / "ablation" / f"{s['key']}.json"
     return store.root / "ablation" / f"{run_id}.json"
 
 
@@ -533,11 +540,14 @@ def _read_ablation(path: Path) -> list[tuple[str, tuple[float, ...]]]:
 
 
 def _ablation_section(r: _Run) -> list[Block]:
-    path = ablation_file(r.store, r.run_id)
+    path = ablation_file(r.store, r.run_id, r.run.get("stages") or ())
     cols = ("row", *METHOD_COLUMNS)
     if path.is_file():
         rows = _read_ablation(path)
-        blocks: list[Block] = [Text(f"From {path.name} (lt3d ablate --out).")]
+        blocks: list[Block] = [Text(
+            f"From {path.name} (the run's ablate stage, or lt3d ablate --out). Its calibrated "
+            "rows are tuned on the evaluated split itself, as the paper's ablation is; the "
+            "method table's MMLF is calibrated on the calibrate split.")]
     else:
         present = {m.method for m in r.methods}
         rows = [(name, r.metrics.method_row(method))

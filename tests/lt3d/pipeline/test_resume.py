@@ -64,6 +64,7 @@ def test_sigkill_mid_stage_resumes_to_the_same_bytes(tmp_path: Path) -> None:
     proc = _start(store, config)
     out = proc.communicate(timeout=600)[0].decode()
     assert proc.returncode == 0, out
+    assert "methods on small mini_val" in out and "mmlf" in out
     info = Registry(store).run("latest")
     status = {s["slot"]: (s["status"], s["reason"]) for s in info["stages"]
               if not s["slot"].startswith("check:")}
