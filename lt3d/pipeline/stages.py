@@ -26,7 +26,7 @@ import os
 import shutil
 import time
 import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -186,14 +186,23 @@ def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
                            {"dataset": name, "fingerprint": doc["fingerprint"]})
     source = dict(p["source"])
     if source["kind"] == "synth":
-        from lt3d.synth import generate
-
         final = store.root / "sources" / key
         if not (final / "lt3d_synth.json").is_file():
-            partial = store.root / "sources" / f".{key}.partial-{uuid.uuid4().hex[:6]}"
+            from lt3d.synth.generate import generate
+
+            partial = _synth_partial(store, key)
+            staged = partial / "_scenes"
+
+            def staged_or_written(fn: Callable[[Any], dict[str, Any]], jobs: list[Any]
+                                  ) -> Iterator[dict[str, Any]]:
+                for job in jobs:
+                    done = staged / f"{job.name}.json"
+                    yield json.loads(done.read_text()) if done.is_file() else fn(job)
+
             generate(partial, scenes=int(source["scenes"]),
                      samples_per_scene=int(source["samples_per_scene"]),
-                     seed=int(source["seed"]))
+                     seed=int(source["seed"]), scene_map=staged_or_written, resume=True)
+            shutil.rmtree(staged, ignore_errors=True)
             if final.exists():
                 shutil.rmtree(final)
             os.replace(partial, final)
@@ -209,6 +218,51 @@ def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
                           "dataset": name, "lt3d_version": lt3d.__version__})
     return _result(step, store, p, key, "computed", t0, inputs,
                    {"dataset": name, "fingerprint": fingerprint})
+
+
+def _synth_partial(store: Store, key: str) -> Path:
+    """The staging folder of a synthetic source (per-scene results in ``_scenes/``)."""
+    return store.root / "sources" / f"{key}.partial"
+
+
+def _synth_jobs(step: Step, store: Store) -> tuple[str, list[Any]]:
+    from lt3d.synth.generate import plan_scenes
+
+    inputs = _ingest_inputs(step.params)
+    key = f"{step.params['dataset']}-{_hash(inputs)}"
+    src = step.params["source"]
+    return key, plan_scenes(_synth_partial(store, key), scenes=int(src["scenes"]),
+                            samples_per_scene=int(src["samples_per_scene"]),
+                            seed=int(src["seed"]))[1]
+
+
+def ingest_scenes(step: Step, upstream: Upstream, store: Store) -> list[str]:
+    """The scenes of a synthetic source still to write.
+
+    None for a nuScenes source (a version is one set of JSON tables, ingested as one task) or
+    when the source exists.
+    """
+    if step.params["source"]["kind"] != "synth":
+        return []
+    key, jobs = _synth_jobs(step, store)
+    if (store.root / "sources" / key / "lt3d_synth.json").is_file():
+        return []
+    staged = _synth_partial(store, key) / "_scenes"
+    return [j.name for j in jobs if not (staged / f"{j.name}.json").is_file()]
+
+
+def ingest_scene(step: Step, upstream: Upstream, scene: str, store: Store) -> str:
+    """Write one scene of a synthetic source into its staging folder; return the scene."""
+    from lt3d.synth.generate import write_scene
+
+    key, jobs = _synth_jobs(step, store)
+    job = next((j for j in jobs if j.name == scene), None)
+    if job is None:
+        raise InputError(f"expected a scene of the synthetic source, got {scene!r}",
+                         field="scene")
+    result = write_scene(job)
+    _atomic_json(_synth_partial(store, key) / "_scenes" / f"{scene}.json", result)
+    return scene
 
 
 # -- detect ----------------------------------------------------------------------------------
@@ -499,7 +553,8 @@ STAGES: dict[str, StageFn] = {
 #: Stages that can fan out per scene: (scenes still to compute, compute one scene).
 SCENE_STAGES: dict[str, tuple[Callable[[Step, Upstream, Store], list[str]],
                               Callable[[Step, Upstream, str, Store], str]]] = {
-    "detect": (detect_scenes, detect_scene), "fuse": (fuse_scenes, fuse_scene),
+    "ingest": (ingest_scenes, ingest_scene), "detect": (detect_scenes, detect_scene),
+    "fuse": (fuse_scenes, fuse_scene),
 }
 
 

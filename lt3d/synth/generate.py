@@ -20,7 +20,7 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -623,8 +623,90 @@ def _static_tables(ctx: _Context, locations_logs: dict[str, list[str]]) -> None:
         ctx.writer.write_bytes(filename, png.tobytes())
 
 
-def generate(
+@dataclass(frozen=True)
+class SceneJob:
+    """One scene of a world to write: everything :func:`write_scene` needs (picklable)."""
+
+    dataroot: str
+    seed: int
+    index: int
+    name: str
+    split: str
+    location: str
+    placements: dict[str, tuple[int, int]]
+    samples_per_scene: int
+
+
+#: Runs the scene jobs (in order or not) and returns their results in job order.
+SceneMap = Callable[
+    [Callable[[SceneJob], dict[str, Any]], list[SceneJob]], Iterable[dict[str, Any]]
+]
+
+
+def write_scene(job: SceneJob) -> dict[str, Any]:
+    """Write one scene's sensor files; return its table records, counts and file count.
+
+    Scenes are independent (generators seeded by (seed, scene), tokens derived from keys), so
+    they can be written in any order or process; :func:`generate` concatenates the records in
+    scene order, which gives the same tables as writing them one after the other.
+    """
+    catalog, rig = load_catalog(), load_rig()
+    views = [make_view(cam, catalog.world) for cam in rig.cameras]
+    counts = _Counts()
+    tables = _Tables()
+    with _writer(Path(job.dataroot), catalog.world.jpeg_quality) as writer:
+        ctx = _Context(job.seed, catalog, rig, Tokens(job.seed), tables, writer, counts, views)
+        _SceneWriter(ctx, job.index, job.name, job.split, job.location, job.placements,
+                     job.samples_per_scene).write()
+        n_files = writer.files
+    logger.info("scene %s (%s) written", job.name, job.split)
+    return {"records": tables.records, "files": n_files,
+            "counts": {"instances": counts.instances, "annotations": counts.annotations,
+                       "with_points": counts.with_points, "visibility": counts.visibility}}
+
+
+def plan_scenes(
     dataroot: Path, *, scenes: int = 10, samples_per_scene: int = 20, seed: int = 0
+) -> tuple[str, list[SceneJob]]:
+    """The nuScenes version and the scene jobs of a world (see :func:`generate`)."""
+    if scenes < 1:
+        raise ValueError(f"scenes: expected >= 1, got {scenes}")
+    if samples_per_scene < 1:
+        raise ValueError(f"samples_per_scene: expected >= 1, got {samples_per_scene}")
+    if seed < 0:
+        raise ValueError(f"seed: expected >= 0, got {seed}")
+    catalog = load_catalog()
+    rng = np.random.default_rng([seed, 0])
+    version, chosen = choose_scenes(rng, scenes, _load_splits())
+    location_names = list(catalog.world.locations)
+    probs = np.array([catalog.world.locations[n] for n in location_names])
+    locations = [
+        location_names[int(i)]
+        for i in rng.choice(len(location_names), size=len(chosen), p=probs / probs.sum())
+    ]
+    allocation = allocate_instances(rng, catalog, [split for _, split in chosen])
+    jobs = [
+        SceneJob(str(dataroot), seed, i, name, split, locations[i], allocation[i],
+                 samples_per_scene)
+        for i, (name, split) in enumerate(chosen)
+    ]
+    return version, jobs
+
+
+def _merge_counts(counts: _Counts, part: dict[str, Any]) -> None:
+    for key in ("instances", "annotations", "with_points"):
+        table: dict[str, dict[str, int]] = getattr(counts, key)
+        for split, per_cat in part[key].items():
+            row = table.setdefault(split, {})
+            for cat, n in per_cat.items():
+                row[cat] = row.get(cat, 0) + int(n)
+    for tok, n in part["visibility"].items():
+        counts.visibility[tok] = counts.visibility.get(tok, 0) + int(n)
+
+
+def generate(
+    dataroot: Path, *, scenes: int = 10, samples_per_scene: int = 20, seed: int = 0,
+    scene_map: SceneMap | None = None, resume: bool = False,
 ) -> dict[str, Any]:
     """Write a synthetic nuScenes-format dataset.
 
@@ -635,6 +717,10 @@ def generate(
             more give ``v1.0-trainval`` with train / val scene names.
         samples_per_scene: keyframes per scene (2 Hz, as nuScenes).
         seed: non-negative seed; the same seed gives the same bytes in every file.
+        scene_map: runs the scene jobs (default: one after the other, here); e.g. on other
+            processes sharing ``dataroot``, or returning results staged by an earlier run.
+        resume: ``dataroot`` is a staging folder with scenes already written (by
+            :func:`write_scene`): keep its files.
 
     Returns:
         The summary also written to ``DATAROOT/lt3d_synth.json``: ``simulated: true``, the seed
@@ -645,42 +731,32 @@ def generate(
         ValueError: a non-positive size or a negative seed.
         FileExistsError: ``dataroot`` holds files that are not a synthetic world.
     """
-    if scenes < 1:
-        raise ValueError(f"scenes: expected >= 1, got {scenes}")
-    if samples_per_scene < 1:
-        raise ValueError(f"samples_per_scene: expected >= 1, got {samples_per_scene}")
-    if seed < 0:
-        raise ValueError(f"seed: expected >= 0, got {seed}")
     started = time.perf_counter()
     dataroot = Path(dataroot)
+    version, jobs = plan_scenes(dataroot, scenes=scenes, samples_per_scene=samples_per_scene,
+                                seed=seed)
     catalog, rig = load_catalog(), load_rig()
-    rng = np.random.default_rng([seed, 0])
-    version, chosen = choose_scenes(rng, scenes, _load_splits())
-    location_names = list(catalog.world.locations)
-    probs = np.array([catalog.world.locations[n] for n in location_names])
-    locations = [
-        location_names[int(i)]
-        for i in rng.choice(len(location_names), size=len(chosen), p=probs / probs.sum())
-    ]
-    allocation = allocate_instances(rng, catalog, [split for _, split in chosen])
-    _prepare_root(dataroot)
-    views = [make_view(cam, catalog.world) for cam in rig.cameras]
+    chosen = [(j.name, j.split) for j in jobs]
+    if not resume:
+        _prepare_root(dataroot)
+    dataroot.mkdir(parents=True, exist_ok=True)
     counts = _Counts()
     tokens = Tokens(seed)
     tables = _Tables()
+    n_files = 0
+    for part in (scene_map or map)(write_scene, jobs):
+        for name, records in part["records"].items():
+            tables.records[name].extend(records)
+        _merge_counts(counts, part["counts"])
+        n_files += int(part["files"])
+    views = [make_view(cam, catalog.world) for cam in rig.cameras]
     with _writer(dataroot, catalog.world.jpeg_quality) as writer:
         ctx = _Context(seed, catalog, rig, tokens, tables, writer, counts, views)
-        for i, (name, split) in enumerate(chosen):
-            scene_writer = _SceneWriter(
-                ctx, i, name, split, locations[i], allocation[i], samples_per_scene
-            )
-            scene_writer.write()
-            logger.info("scene %s (%s) written", name, split)
         logs_by_location: dict[str, list[str]] = {}
-        for i, location in enumerate(locations):
-            logs_by_location.setdefault(location, []).append(tokens("log", i))
+        for i, job in enumerate(jobs):
+            logs_by_location.setdefault(job.location, []).append(tokens("log", i))
         _static_tables(ctx, logs_by_location)
-        n_files = writer.files
+        n_files += writer.files
     table_dir = dataroot / version
     table_dir.mkdir(parents=True, exist_ok=True)
     for name in TABLES:

@@ -74,3 +74,4 @@ def test_dask_two_workers_same_bytes(reference: Path, tmp_path: Path) -> None:
     val = [t for t in _task_runs_named("detect:lidar:mini_val: ") if not t.endswith("scenes")]
     assert 0 < len(val) < len(scenes)  # the mini_val scenes, one task each
     assert _task_runs_named("fuse:mmlf: ")
+    assert len(_task_runs_named("ingest: scene-")) == len(scenes)  # the world, scene by scene
