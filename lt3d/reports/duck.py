@@ -1,0 +1,545 @@
+"""DuckDB over the store: logical views of every table, and running ``sql/`` files on them.
+
+:func:`connect` opens an in-memory DuckDB connection and registers one view per logical table
+(shared spec style.md convention 10). The views read the store's Parquet files where they lie;
+nothing is copied except the small bookkeeping tables (which file belongs to which cache entry,
+dataset or evaluation) and the run registry, which is read once, read-only, and detached at once
+so that an open report connection never blocks the pipeline's registry writes.
+
+Views (``VIEWS`` lists them; each exists, with its columns, even when the store has no file for
+it yet):
+
+* ``samples``, ``sensors``, ``annotations``: the dataset tables, ``dataset`` first, union over
+  every dataset of the store;
+* ``detection_entries``: one row per committed detection cache entry (``.partial`` staging
+  folders are ignored);
+* ``detections``: every 3D detection of every entry, fused ones included, with
+  ``detector_key``, ``detector`` (the manifest's detector name), ``dataset``, ``split``;
+* ``detections_2d``: the 2D detections, with the same entry columns;
+* ``fused``: the ``detections`` rows of entries whose detector name starts with ``fused-``, with
+  ``method`` (the fusion method of the entry's config, else the name without ``fused-``);
+* ``evaluations``: one row per ``<store>/evaluations/<key>/`` (from ``metrics_summary.json``);
+* ``eval_detections``, ``eval_gt``, ``eval_details`` and ``breakdown_confusion``,
+  ``breakdown_distance``, ``breakdown_visibility``, ``breakdown_superclass``: the evaluation
+  tables, ``evaluation_key`` first, union over every evaluation;
+* ``runs``, ``run_stages``, ``run_methods``, ``metrics`` (the registry's ``run_metrics``);
+* ``calibration_params``: one row per calibration artifact x parameter x class;
+* ``taxonomy``: the classes of every taxonomy (``taxonomy``, ``class_name``, ``superclass``,
+  ``group_name``, ``range_m``, ``class_order``).
+
+Values never enter SQL text: queries take ``$name`` parameters. The only text interpolated into
+the view definitions is the list of file paths found in the store, each quoted as a SQL string
+literal (single quotes doubled).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import duckdb
+import pyarrow as pa
+
+from lt3d.errors import LT3DError
+from lt3d.io.schemas import schema_of
+from lt3d.io.store import DATASET_TABLES, Store
+from lt3d.taxonomy import available_taxonomies, load_taxonomy
+
+#: Folder of the SQL files (``reports/``, ``checks/``), beside the package in the checkout.
+SQL_DIR = Path(__file__).resolve().parents[2] / "sql"
+REGISTRY_FILE = "registry.duckdb"
+REGISTRY_TABLES = {"runs": "runs", "run_stages": "run_stages", "run_methods": "run_methods",
+                   "metrics": "run_metrics"}
+EVAL_TABLES = {
+    "eval_detections": "eval_detections",
+    "eval_gt": "eval_gt",
+    "eval_details": "metrics_details",
+    "breakdown_confusion": "breakdown_confusion",
+    "breakdown_distance": "breakdown_distance",
+    "breakdown_visibility": "breakdown_visibility",
+    "breakdown_superclass": "breakdown_superclass",
+}
+VIEWS = (
+    "samples", "sensors", "annotations", "detection_entries", "detections", "detections_2d",
+    "fused", "evaluations", *EVAL_TABLES, "runs", "run_stages", "run_methods", "metrics",
+    "calibration_params", "taxonomy",
+)
+_VIEW_DATASET_TABLES = tuple(t for t in DATASET_TABLES if t in ("samples", "sensors",
+                                                                 "annotations"))
+_NUMERIC_RE = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
+_INT_RE = re.compile(r"^[+-]?\d+$")
+
+_ENTRY_SCHEMA = pa.schema([
+    ("detector_key", pa.string()),
+    ("table_name", pa.string()),
+    ("detector", pa.string()),
+    ("method", pa.string()),
+    ("kind", pa.string()),
+    ("modality", pa.string()),
+    ("taxonomy", pa.string()),
+    ("dataset", pa.string()),
+    ("split", pa.string()),
+    ("num_rows", pa.int64()),
+    ("created_at", pa.string()),
+])
+_EVALUATION_SCHEMA = pa.schema([
+    ("evaluation_key", pa.string()),
+    ("preset", pa.string()),
+    ("preset_version", pa.int64()),
+    ("preset_config_hash", pa.string()),
+    ("dataset", pa.string()),
+    ("split", pa.string()),
+    ("source", pa.string()),
+    ("min_recall", pa.float64()),
+    ("min_precision", pa.float64()),
+    ("dist_th_tp", pa.float64()),
+    ("mean_ap", pa.float64()),
+    ("nd_score", pa.float64()),
+])
+_CALIBRATION_SCHEMA = pa.schema([
+    ("calibration_key", pa.string()),
+    ("method", pa.string()),
+    ("accepted", pa.bool_()),
+    ("param", pa.string()),
+    ("class_name", pa.string()),
+    ("value", pa.float64()),
+])
+_TAXONOMY_SCHEMA = pa.schema([
+    ("taxonomy", pa.string()),
+    ("class_name", pa.string()),
+    ("superclass", pa.string()),
+    ("group_name", pa.string()),
+    ("range_m", pa.float64()),
+    ("class_order", pa.int32()),
+])
+
+
+class QueryError(LT3DError):
+    """A query that cannot run: bad SQL, a missing or unknown parameter, a missing file."""
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """The outcome of one ``sql/checks/*.sql`` query.
+
+    Attributes:
+        name: the check's file stem, e.g. ``scores_in_unit_interval``.
+        path: the SQL file.
+        rows: the offending rows (empty means the check passed).
+    """
+
+    name: str
+    path: Path
+    rows: pa.Table
+
+    @property
+    def num_rows(self) -> int:
+        """Number of offending rows."""
+        return int(self.rows.num_rows)
+
+    @property
+    def passed(self) -> bool:
+        """Whether the check found nothing."""
+        return self.num_rows == 0
+
+
+def sql_literal(text: str) -> str:
+    """``text`` as a SQL string literal (single quotes doubled): for file paths only."""
+    return "'" + text.replace("'", "''") + "'"
+
+
+def _path_list(paths: list[Path]) -> str:
+    return "[" + ", ".join(sql_literal(p.as_posix()) for p in paths) + "]"
+
+
+def _ident(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _load_table(con: duckdb.DuckDBPyConnection, name: str, table: pa.Table) -> None:
+    """Materialise an Arrow table as a DuckDB table ``name`` (in memory)."""
+    tmp = f"_arrow_{name}"
+    con.register(tmp, table)
+    try:
+        con.execute(f"create table {_ident(name)} as select * from {_ident(tmp)}")
+    finally:
+        con.unregister(tmp)
+
+
+def _files_view(con: duckdb.DuckDBPyConnection, view: str, files: list[tuple[Path, dict[str, Any]]],
+                extra: pa.Schema, schema: pa.Schema) -> None:
+    """A view over Parquet files of one schema, each file's ``extra`` columns in front.
+
+    The ``extra`` values go into a small in-memory table joined on the file name (so they are
+    data, not SQL text); without files the view selects from an empty table of the same columns.
+    """
+    cols = ", ".join(f"d.{_ident(f.name)}" for f in schema)
+    extra_cols = ", ".join(f"f.{_ident(f.name)}" for f in extra)
+    if not files:
+        empty = pa.schema([*extra, *[pa.field(f.name, f.type) for f in schema]]).empty_table()
+        _load_table(con, f"_empty_{view}", empty)
+        con.execute(f"create view {_ident(view)} as select * from {_ident('_empty_' + view)}")
+        return
+    paths = [p.resolve() for p, _ in files]
+    index = pa.table(
+        {"filename": [p.as_posix() for p in paths],
+         **{f.name: pa.array([v[f.name] for _, v in files], f.type) for f in extra}}
+    )
+    _load_table(con, f"_files_{view}", index)
+    con.execute(
+        f"create view {_ident(view)} as select {extra_cols}, {cols} from read_parquet("
+        f"{_path_list(paths)}, filename = true, union_by_name = true, hive_partitioning = false)"
+        f" d join {_ident('_files_' + view)} f on d.filename = f.filename"
+    )
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def _opt_str(value: Any) -> str | None:
+    return None if value is None else str(value)
+
+
+def _visible(folder: Path) -> list[Path]:
+    """Sub-folders of ``folder`` that are committed (no dot prefix, no ``.partial`` suffix)."""
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")
+                  and not p.name.endswith(".partial"))
+
+
+def _detection_entries(store: Store) -> list[tuple[Path, dict[str, Any]]]:
+    out = []
+    for folder in _visible(store.root / "detections"):
+        man = _read_json(folder / "_manifest.json")
+        if man is None:
+            continue
+        det = (man.get("inputs") or {}).get("detector") or {}
+        name = str(det.get("name") or folder.name)
+        config: dict[str, Any] = det["config"] if isinstance(det.get("config"), dict) else {}
+        method = None
+        if name.startswith("fused-"):
+            method = str(config.get("method") or name.removeprefix("fused-"))
+        kind = det.get("kind")
+        table = man.get("table") or ("detections_2d" if kind == "2d" else "detections_3d")
+        rows = man.get("rows")
+        out.append((folder, {
+            "detector_key": folder.name,
+            "table_name": str(table),
+            "detector": name,
+            "method": method,
+            "kind": _opt_str(kind),
+            "modality": _opt_str(det.get("modality")),
+            "taxonomy": _opt_str(det.get("taxonomy")),
+            "dataset": _opt_str((man.get("dataset") or {}).get("name")),
+            "split": _opt_str(man.get("split") or (man.get("inputs") or {}).get("split")),
+            "num_rows": rows if isinstance(rows, int) and not isinstance(rows, bool) else None,
+            "created_at": _opt_str(man.get("created_at")),
+        }))
+    return out
+
+
+def _register_detections(con: duckdb.DuckDBPyConnection, store: Store) -> None:
+    entries = _detection_entries(store)
+    _load_table(con, "detection_entries", pa.Table.from_pylist(
+        [e for _, e in entries], schema=_ENTRY_SCHEMA))
+    keep = ("detector_key", "detector", "dataset", "split")
+    extra = pa.schema([_ENTRY_SCHEMA.field(k) for k in keep])
+    for view, table in (("detections", "detections_3d"), ("detections_2d", "detections_2d")):
+        files = [
+            (part, {k: e[k] for k in keep})
+            for folder, e in entries if e["table_name"] == table
+            for part in sorted(folder.glob("scene=*/*.parquet"))
+        ]
+        _files_view(con, view, files, extra, schema_of(table))
+    cols = ", ".join(f"d.{_ident(f.name)}" for f in schema_of("detections_3d"))
+    keys = ", ".join(f"d.{_ident(k)}" for k in keep)
+    con.execute(
+        f"create view fused as select {keys}, e.method, {cols} from detections d"
+        " join detection_entries e on d.detector_key = e.detector_key"
+        " where starts_with(e.detector, 'fused-')"
+    )
+
+
+def _register_datasets(con: duckdb.DuckDBPyConnection, store: Store) -> None:
+    names = store.list_datasets()
+    extra = pa.schema([("dataset", pa.string())])
+    for table in _VIEW_DATASET_TABLES:
+        files = [
+            (store.datasets_dir / n / f"{table}.parquet", {"dataset": n})
+            for n in names if (store.datasets_dir / n / f"{table}.parquet").is_file()
+        ]
+        _files_view(con, table, files, extra, schema_of(table))
+
+
+def _float(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
+
+
+def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store) -> None:
+    rows = []
+    folders = []
+    for folder in _visible(store.root / "evaluations"):
+        summary = _read_json(folder / "metrics_summary.json")
+        if summary is None:
+            continue
+        folders.append(folder)
+        cfg = summary.get("cfg") or {}
+        preset = summary.get("preset") or {}
+        ds = summary.get("dataset") or {}
+        version = preset.get("version")
+        rows.append({
+            "evaluation_key": folder.name,
+            "preset": _opt_str(preset.get("name")),
+            "preset_version": version if isinstance(version, int) else None,
+            "preset_config_hash": _opt_str(preset.get("config_hash")),
+            "dataset": _opt_str(ds.get("name")),
+            "split": _opt_str(ds.get("split")),
+            "source": _opt_str((summary.get("meta") or {}).get("source")),
+            "min_recall": _float(cfg.get("min_recall")),
+            "min_precision": _float(cfg.get("min_precision")),
+            "dist_th_tp": _float(cfg.get("dist_th_tp")),
+            "mean_ap": _float(summary.get("mean_ap")),
+            "nd_score": _float(summary.get("nd_score")),
+        })
+    _load_table(con, "evaluations", pa.Table.from_pylist(rows, schema=_EVALUATION_SCHEMA))
+    extra = pa.schema([("evaluation_key", pa.string())])
+    for view, table in EVAL_TABLES.items():
+        files = [
+            (f / f"{table}.parquet", {"evaluation_key": f.name})
+            for f in folders if (f / f"{table}.parquet").is_file()
+        ]
+        _files_view(con, view, files, extra, schema_of(table))
+
+
+def _calibration_rows(store: Store) -> list[dict[str, Any]]:
+    folder = store.root / "calibration"
+    rows: list[dict[str, Any]] = []
+    if not folder.is_dir():
+        return rows
+    for path in sorted(folder.glob("*.json")):
+        if path.name.startswith("."):
+            continue
+        doc = _read_json(path)
+        if doc is None or not isinstance(doc.get("params"), dict):
+            continue
+        key = str(doc.get("key") or path.stem)
+        accepted = doc.get("accepted") if isinstance(doc.get("accepted"), bool) else None
+        base = {"calibration_key": key, "method": _opt_str(doc.get("method")),
+                "accepted": accepted}
+        for param, value in sorted(doc["params"].items()):
+            if isinstance(value, dict):
+                for cls, v in sorted(value.items()):
+                    if _float(v) is not None:
+                        rows.append({**base, "param": param, "class_name": cls,
+                                     "value": _float(v)})
+            elif _float(value) is not None:
+                rows.append({**base, "param": param, "class_name": None, "value": _float(value)})
+    return rows
+
+
+def _taxonomy_rows() -> list[dict[str, Any]]:
+    rows = []
+    for name in available_taxonomies():
+        tax = load_taxonomy(name)
+        for i, c in enumerate(tax.classes):
+            rng = tax.info[c].range_m
+            rows.append({
+                "taxonomy": name,
+                "class_name": c,
+                "superclass": tax.parent(c),
+                "group_name": tax.groups.get(c),
+                "range_m": rng if math.isfinite(rng) else None,
+                "class_order": i,
+            })
+    return rows
+
+
+def _registry_ddl() -> str:
+    return resources.files("lt3d.pipeline").joinpath("registry.sql").read_text()
+
+
+def _register_registry(con: duckdb.DuckDBPyConnection, store: Store, retries: int = 20) -> None:
+    """Copy the registry tables into memory (read-only attach, detached at once)."""
+    path = store.root / REGISTRY_FILE
+    attached = False
+    if path.is_file():
+        for attempt in range(retries):
+            try:
+                con.execute(f"attach {sql_literal(path.resolve().as_posix())} as _registry"
+                            " (read_only)")
+                attached = True
+                break
+            except duckdb.IOException:  # a registry write holds the lock for a moment
+                if attempt == retries - 1:
+                    raise
+                time.sleep(0.1)
+    if not attached:
+        con.execute("attach ':memory:' as _registry")
+        con.execute("use _registry")
+        con.execute(_registry_ddl())
+        con.execute("use memory")
+    try:
+        for view, table in REGISTRY_TABLES.items():
+            con.execute(f"create table {_ident(view)} as select * from _registry.{_ident(table)}")
+    finally:
+        con.execute("detach _registry")
+
+
+def connect(store: Store | str | Path | None = None, *,
+            threads: int | None = None) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB connection with every view of the store registered (module doc).
+
+    Args:
+        store: the store (or its root; default ``$LT3D_STORE``, else ``./data``).
+        threads: DuckDB worker threads (default: DuckDB's, one per core).
+
+    Returns:
+        The connection; close it when done (it holds no lock on the store's files).
+    """
+    st = store if isinstance(store, Store) else Store(store)
+    con = duckdb.connect()
+    try:
+        if threads is not None:
+            con.execute(f"set threads = {int(threads)}")
+        _register_datasets(con, st)
+        _register_detections(con, st)
+        _register_evaluations(con, st)
+        _register_registry(con, st)
+        _load_table(con, "calibration_params",
+                    pa.Table.from_pylist(_calibration_rows(st), schema=_CALIBRATION_SCHEMA))
+        _load_table(con, "taxonomy",
+                    pa.Table.from_pylist(_taxonomy_rows(), schema=_TAXONOMY_SCHEMA))
+    except BaseException:
+        con.close()
+        raise
+    return con
+
+
+def read_query(query_or_path: str | Path) -> str:
+    """The SQL text of a query: ``query_or_path`` itself, or the file it names.
+
+    A :class:`~pathlib.Path`, or a string ending in ``.sql`` without whitespace, is a file.
+
+    Raises:
+        QueryError: the file does not exist or cannot be read.
+    """
+    is_file = isinstance(query_or_path, Path) or (
+        query_or_path.strip().endswith(".sql") and not re.search(r"\s", query_or_path.strip()))
+    if not is_file:
+        return str(query_or_path)
+    path = Path(str(query_or_path).strip())
+    try:
+        return path.read_text()
+    except OSError as exc:
+        raise QueryError(f"{path}: cannot read the query ({exc.strerror or exc})") from None
+
+
+def parse_param(text: str) -> tuple[str, int | float | str]:
+    """``name=value`` -> (name, value): an int or float where the value looks numeric.
+
+    Raises:
+        QueryError: no ``=`` or an empty name.
+    """
+    name, sep, value = text.partition("=")
+    name = name.strip().lstrip("$")
+    if not sep or not name:
+        raise QueryError(f"--param: expected NAME=VALUE, got {text!r}")
+    if _INT_RE.match(value.strip()):
+        return name, int(value)
+    if _NUMERIC_RE.match(value.strip()):
+        return name, float(value)
+    return name, value
+
+
+def query_params(sql: str) -> set[str]:
+    """The ``$name`` parameters a query uses (outside comments and string literals)."""
+    tokens = re.finditer(r"'(?:[^']|'')*'|\"(?:[^\"]|\"\")*\"|--[^\n]*|/\*.*?\*/"
+                         r"|\$([A-Za-z_][A-Za-z0-9_]*)", sql, flags=re.DOTALL)
+    return {m.group(1) for m in tokens if m.group(1)}
+
+
+def query(con: duckdb.DuckDBPyConnection, sql: str,
+          params: dict[str, Any] | None = None) -> pa.Table:
+    """Run ``sql`` with ``$name`` parameters bound on an open connection.
+
+    Raises:
+        QueryError: an unknown or missing parameter, or DuckDB refused the query (syntax,
+            unknown view or column).
+    """
+    given = set(params or {})
+    wanted = query_params(sql)
+    if given - wanted:
+        raise QueryError(f"unknown parameter(s) {', '.join(sorted(given - wanted))}; the query"
+                         f" takes {', '.join('$' + p for p in sorted(wanted)) or 'none'}")
+    if wanted - given:
+        raise QueryError(f"missing parameter(s) {', '.join(sorted(wanted - given))}"
+                         " (give them as --param NAME=VALUE)")
+    try:
+        rel = con.sql(sql, params=dict(params) if params else None)
+        if rel is None:
+            return pa.table({})
+        return rel.to_arrow_table()
+    except duckdb.Error as exc:
+        raise QueryError(str(exc).strip()) from None
+
+
+def run_sql(store: Store | str | Path | None, query_or_path: str | Path,
+            params: dict[str, Any] | None = None, *, threads: int | None = None) -> pa.Table:
+    """Run one query (text or ``.sql`` file) over the store's views.
+
+    Args:
+        store: the store (or its root).
+        query_or_path: the SQL text, or the file holding it (see :func:`read_query`).
+        params: values of the query's ``$name`` parameters (bound, never formatted into SQL).
+        threads: DuckDB worker threads.
+
+    Returns:
+        The result as an Arrow table.
+
+    Raises:
+        QueryError: a missing file, bad SQL, a missing or unknown parameter.
+    """
+    sql = read_query(query_or_path)
+    con = connect(store, threads=threads)
+    try:
+        return query(con, sql, params)
+    finally:
+        con.close()
+
+
+def check_files(folder: Path | None = None) -> list[Path]:
+    """The check queries, ``sql/checks/*.sql``, sorted by name."""
+    return sorted((folder or SQL_DIR / "checks").glob("*.sql"))
+
+
+def run_checks(store: Store | str | Path | None = None,
+               folder: Path | None = None) -> list[CheckResult]:
+    """Run every check query on one connection; each result lists its offending rows.
+
+    Args:
+        store: the store (or its root).
+        folder: the folder of check queries (default ``sql/checks``).
+
+    Raises:
+        QueryError: a check query does not run.
+    """
+    con = connect(store)
+    try:
+        return [
+            CheckResult(p.stem, p, query(con, read_query(p)))
+            for p in check_files(folder)
+        ]
+    finally:
+        con.close()
