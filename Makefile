@@ -33,7 +33,7 @@ browser:
 	  && apt-get install -y -q chromium >/dev/null 2>&1 || echo "note: chromium not installed"; }
 
 unit: $(STAMP) browser
-	$(BIN)/pytest -n 2 -m "not slow and not reference"
+	$(BIN)/pytest -n 2 --dist loadgroup -m "not slow and not reference"
 
 test: lint typecheck unit
 

@@ -12,7 +12,8 @@ from lt3d.pipeline.registry import Registry
 
 from ..lt3d.pipeline.world import SMALL_TOML, artifact_digests, small_config
 
-pytestmark = pytest.mark.usefixtures("prefect_server")
+# One worker runs every flow test, so the session starts one Prefect server.
+pytestmark = [pytest.mark.usefixtures("prefect_server"), pytest.mark.xdist_group("prefect")]
 
 
 @pytest.fixture(scope="module")

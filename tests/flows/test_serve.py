@@ -9,11 +9,14 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from lt3d.pipeline.registry import Registry
 
 from ..lt3d.pipeline.world import SMALL_TOML
 
 CRON = "0 3 * * *"
+pytestmark = pytest.mark.xdist_group("prefect")
 
 
 def test_serve_registers_a_scheduled_deployment_and_runs_it(prefect_server: str,
