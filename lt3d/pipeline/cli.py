@@ -77,21 +77,30 @@ def stage_table(stages: list[dict[str, Any]], title: str) -> Table:
 def _progress(total: int) -> Iterator[None]:
     """A progress bar over the plan's steps, fed by the run's stage records."""
     from lt3d.pipeline import benchmark as bm
+    from lt3d.pipeline import stages
 
-    progress = Progress(TextColumn("[bold]{task.description:<30}"), BarColumn(),
+    progress = Progress(TextColumn("[bold]{task.description:<36}"), BarColumn(),
                         MofNCompleteColumn(), TimeElapsedColumn(), console=err_console,
                         transient=False, disable=not err_console.is_terminal)
-    task = progress.add_task("benchmark", total=total)
+    task = progress.add_task("benchmark: stages", total=total)
+    scenes = progress.add_task("scenes", total=None, visible=False)
 
-    def listener(result: Any) -> None:
+    def on_result(result: Any) -> None:
         progress.update(task, advance=1, description=f"{result.slot} ({result.status})")
+        progress.update(scenes, visible=False)
 
-    bm.LISTENERS.append(listener)
+    def on_scene(slot: str, done: int, of: int) -> None:
+        progress.update(scenes, completed=done, total=of, visible=True,
+                        description=f"  {slot}: scenes")
+
+    bm.LISTENERS.append(on_result)
+    stages.SCENE_PROGRESS.append(on_scene)
     try:
         with progress:
             yield
     finally:
-        bm.LISTENERS.remove(listener)
+        bm.LISTENERS.remove(on_result)
+        stages.SCENE_PROGRESS.remove(on_scene)
 
 
 @contextmanager

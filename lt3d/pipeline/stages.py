@@ -95,6 +95,24 @@ class StageResult:
 
 Upstream = Mapping[str, StageResult]
 
+#: Callables told ``(slot, scenes done, scenes in all)`` as a stage computes scene by scene in
+#: this process (the CLI's progress bar listens here).
+SCENE_PROGRESS: list[Callable[[str, int, int], None]] = []
+
+
+def _counting(slot: str, total: int, fn: Callable[[str], Any]) -> Callable[[str], Any]:
+    """``fn`` of a scene, telling :data:`SCENE_PROGRESS` after each call."""
+    done = [0]
+
+    def call(scene: str) -> Any:
+        out = fn(scene)
+        done[0] += 1
+        for listener in SCENE_PROGRESS:
+            listener(slot, done[0], total)
+        return out
+
+    return call
+
 
 def _hash(value: Any) -> str:
     return hashlib.sha256(canonical_json(value).encode()).hexdigest()[:16]
@@ -195,9 +213,11 @@ def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
 
             def staged_or_written(fn: Callable[[Any], dict[str, Any]], jobs: list[Any]
                                   ) -> Iterator[dict[str, Any]]:
-                for job in jobs:
+                for i, job in enumerate(jobs):
                     done = staged / f"{job.name}.json"
                     yield json.loads(done.read_text()) if done.is_file() else fn(job)
+                    for listener in SCENE_PROGRESS:
+                        listener(step.slot, i + 1, len(jobs))
 
             generate(partial, scenes=int(source["scenes"]),
                      samples_per_scene=int(source["samples_per_scene"]),
@@ -328,7 +348,8 @@ def detect(step: Step, upstream: Upstream, store: Store) -> StageResult:
             taxonomy=str(imp.get("taxonomy", "nuscenes-lt3d")))
     else:
         spec, ds, split, compute, notes = _detector_job(step, upstream, store)
-        entry = cache.run(spec, ds, split, compute, notes=notes)
+        todo = cache.missing_scenes(spec, ds, split)
+        entry = cache.run(spec, ds, split, _counting(step.slot, len(todo), compute), notes=notes)
     inputs = {"detector": p["name"], "config": entry.manifest["config_hash"],
               "dataset": ds.fingerprint[:16], "split": p["split"]}
     status = "computed" if entry.status.startswith("resumed") and p.get("_fanned_out") else (
@@ -393,7 +414,9 @@ def fuse(step: Step, upstream: Upstream, store: Store) -> StageResult:
     p = step.params
     args = _fuse_args(step, upstream)
     spec, ds, split, compute, notes = fuse_job(**args, store=store)
-    entry = DetectionCache(store).run(spec, ds, split, compute, notes=notes)
+    cache = DetectionCache(store)
+    todo = cache.missing_scenes(spec, ds, split)
+    entry = cache.run(spec, ds, split, _counting(step.slot, len(todo), compute), notes=notes)
     inputs = {"method": p["method"], "params": _hash(p.get("params") or {}),
               "lidar": args["lidar_key"], "camera": args["camera_key"],
               "calibration": args["calibration"]}
