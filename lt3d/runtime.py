@@ -34,6 +34,8 @@ def prefect_environment(store_root: str | Path | None = None) -> dict[str, str]:
         "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "120",
         "PREFECT_LOGGING_LEVEL": os.environ.get("LT3D_PREFECT_LOG_LEVEL", "WARNING"),
         "PREFECT_LOGGING_EXTRA_LOGGERS": "lt3d",
+        # lt3d logs outside a flow run too (the in-process runner, tests): not an error
+        "PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW": "ignore",
         "PREFECT_SERVER_LOGGING_LEVEL": "WARNING",
         "PREFECT_UI_ENABLED": "false",
         "PREFECT_CLI_COLORS": "false",
