@@ -350,7 +350,7 @@ def detect(step: Step, upstream: Upstream, store: Store) -> StageResult:
         spec, ds, split, compute, notes = _detector_job(step, upstream, store)
         todo = cache.missing_scenes(spec, ds, split)
         entry = cache.run(spec, ds, split, _counting(step.slot, len(todo), compute), notes=notes)
-    inputs = {"detector": p["name"], "config": entry.manifest["config_hash"],
+    inputs = {"detector": p["name"], "config": str(entry.manifest["config_hash"])[:16],
               "dataset": ds.fingerprint[:16], "split": p["split"]}
     status = "computed" if entry.status.startswith("resumed") and p.get("_fanned_out") else (
         entry.status)
