@@ -1,4 +1,10 @@
-"""``fuse``: run a fusion method on detection tables, one sample at a time.
+"""``fuse``: run a fusion method on detection tables.
+
+The late-fusion methods apply their per-sample rule (:mod:`lt3d.fusion.match`,
+:mod:`lt3d.fusion.late_fusion`) to all samples at once: :func:`prepare_late` validates and codes
+the inputs and matches the whole split (:func:`lt3d.fusion.batch.match_split`), and
+:func:`fuse_late` applies the score rules to every matched pair (:func:`~lt3d.fusion.
+late_fusion.fuse_pairs`); the results are those of the rule run sample by sample, bit for bit.
 
 Inputs are the store's tables: LiDAR detections (``detections_3d``), camera 2D detections
 (``detections_2d``, for the late-fusion methods), camera 3D detections (``detections_3d``, for
@@ -18,16 +24,19 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from lt3d.errors import InputError, SchemaError
+from lt3d.fusion.batch import SplitMatch, match_split
 from lt3d.fusion.late_fusion import (
     NOT_PROJECTED,
     PASSTHROUGH,
     RELABELLED,
     SOURCES,
-    fuse_sample,
+    FusedRows,
+    fuse_pairs,
 )
-from lt3d.fusion.match import camera_order, match_sample
+from lt3d.fusion.match import camera_order
 from lt3d.fusion.mmf import mmf_sample
 from lt3d.fusion.params import FusionParams, resolve_params
 from lt3d.geometry.boxes import Boxes3D
@@ -187,29 +196,92 @@ def _boxes(table: pa.Table, origin: str) -> Boxes3D:
 
 
 class _Out:
-    """Per-LiDAR-row results, filled sample by sample."""
+    """Per-LiDAR-row results, filled by the method."""
 
     def __init__(self, lidar: pa.Table) -> None:
         n = lidar.num_rows
         self.keep = np.zeros(n, dtype=bool)
         self.score = _floats(lidar, "score").copy()
-        self.class_name = _strings(lidar, "class_name").astype(object)
+        book, code = _encode(lidar.column("class_name"))
+        self.book: NDArrayStr = book
+        self.class_code: NDArrayI64 = code
         self.source = np.full(n, PASSTHROUGH, dtype=np.int64)
-        self.channel: list[str | None] = [None] * n
-        self.sample_data_token: list[str | None] = [None] * n
+        #: The matched 2D detection of each row (a row of ``dets``), -1 if none.
+        self.det_row = np.full(n, -1, dtype=np.int64)
+        self.dets: pa.Table | None = None
         self.camera_index = np.full(n, -1, dtype=np.int64)
         self.iou = np.full(n, np.nan)
 
 
-def _late(
-    lidar: pa.Table,
-    camera_2d: pa.Table,
-    sensors: pa.Table,
-    params: FusionParams,
-    out: _Out,
-) -> None:
-    tokens = _strings(lidar, "sample_token")
-    cls3 = _strings(lidar, "class_name")
+def _encode(column: pa.ChunkedArray | pa.Array) -> tuple[NDArrayStr, NDArrayI64]:
+    """Sorted distinct strings of a string column and each row's index among them."""
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    enc = pc.dictionary_encode(arr.cast(pa.string()))
+    values = np.asarray(enc.dictionary.to_numpy(zero_copy_only=False), dtype=np.str_)
+    idx = np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)
+    if values.size == 0:
+        return values, idx
+    order = np.argsort(values, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return values[order], rank[idx]
+
+
+def _recode(book: NDArrayStr, values: NDArrayStr, idx: NDArrayI64) -> NDArrayI64:
+    """Codes in ``book`` (sorted, holding every value) of rows coded ``idx`` into ``values``."""
+    if values.size == 0:
+        return np.zeros(idx.shape, dtype=np.int64)
+    return np.searchsorted(book, values).astype(np.int64)[idx]
+
+
+class LateData(NamedTuple):
+    """The validated inputs of a late fusion, coded, and their matches (:func:`prepare_late`).
+
+    Attributes:
+        book: sorted class code book (LiDAR and 2D classes, and ``""``).
+        cls3: (N,) LiDAR class codes.
+        s3: (N,) LiDAR scores.
+        l3: (N,) LiDAR logits (NaN: none).
+        keep: (N,) LiDAR rows passing the score gate.
+        sample: (N,) sample code of each LiDAR row.
+        c2d: the 2D detections passing their gate (the rows ``det`` indexes).
+        cls2: (M,) their class codes.
+        s2: (M,) their scores.
+        l2: (M,) their logits (NaN: none).
+        first_det: (N,) first row of ``c2d`` of the LiDAR row's sample, -1 if none.
+        match: the matches; rows of the LiDAR table, rows of ``c2d``.
+    """
+
+    book: NDArrayStr
+    cls3: NDArrayI64
+    s3: NDArrayF64
+    l3: NDArrayF64
+    keep: NDArrayBool
+    sample: NDArrayI64
+    c2d: pa.Table
+    cls2: NDArrayI64
+    s2: NDArrayF64
+    l2: NDArrayF64
+    first_det: NDArrayI64
+    match: SplitMatch
+
+
+def _first_bad(
+    dictionary: NDArrayStr, bad: NDArrayBool
+) -> int:
+    """The bad sample with the smallest token (the per-sample loop's first error)."""
+    idx = np.nonzero(bad)[0]
+    return int(idx[np.argmin(dictionary[idx])]) if idx.size > 1 else int(idx[0])
+
+
+def prepare_late(
+    lidar: pa.Table, camera_2d: pa.Table, sensors: pa.Table, params: FusionParams
+) -> LateData:
+    """Validate and code the inputs of a late fusion and match the whole split at once.
+
+    The tables must conform to their schemas already. Errors: as :func:`fuse`.
+    """
+    n = lidar.num_rows
     s3 = _floats(lidar, "score")
     l3 = _nullable_floats(lidar, "logit", "lidar")
     boxes = _boxes(lidar, "lidar")
@@ -223,14 +295,11 @@ def _late(
         _check_scores_for_logits(s2_all, l2_all, camera_2d, "camera_2d")
     keep2 = _gate(s2_all, params.camera_score_gate, params.camera_score_threshold)
     c2d = camera_2d.filter(pa.array(keep2))
-    tok2 = _strings(c2d, "sample_token")
-    ch2 = _strings(c2d, "channel")
-    cls2 = _strings(c2d, "class_name")
     s2 = s2_all[keep2]
     l2 = l2_all[keep2]
-    xyxy2 = np.column_stack([_floats(c2d, f) for f in ("x1_px", "y1_px", "x2_px", "y2_px")])
-    idx2 = np.asarray(c2d.column("detection_index").to_numpy(), dtype=np.int64)
-    sdt2 = _strings(c2d, "sample_data_token")
+    xyxy2 = np.column_stack(
+        [_floats(c2d, f) for f in ("x1_px", "y1_px", "x2_px", "y2_px")]
+    ).reshape(-1, 4)
 
     missing = [c for c in _SENSOR_COLUMNS if c not in sensors.column_names]
     if missing:
@@ -242,61 +311,157 @@ def _late(
         batch = CameraBatch.from_columns(cams) if cams.num_rows else None
     except ValueError as exc:
         raise InputError(str(exc), file="sensors") from None
-    cam_tok = _strings(cams, "sample_token")
-    cam_ch = _strings(cams, "channel")
-    det_row = np.full(lidar.num_rows, -1, dtype=np.int64)  # matched row of c2d per LiDAR row
-    cam_groups = _groups(cam_tok)
-    det_groups = _groups(tok2)
 
-    for sample, rows_all in _groups(tokens).items():
-        rows = rows_all[gate3[rows_all]]
-        out.keep[rows] = True
-        if rows.size == 0:
-            continue
-        crow = cam_groups.get(sample, np.zeros(0, dtype=np.int64))
-        crow = crow[camera_order([str(c) for c in cam_ch[crow]])]
-        channels = [str(c) for c in cam_ch[crow]]
-        if len(set(channels)) != len(channels):
+    # Samples: those of the LiDAR rows; the cameras and 2D detections of others are ignored.
+    tok = lidar.column("sample_token").combine_chunks().cast(pa.string())
+    enc = pc.dictionary_encode(tok)
+    tokens = enc.dictionary
+    sample = np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)
+    ns = len(tokens)
+    active = np.bincount(sample[gate3], minlength=ns) > 0  # the samples the loop would fuse
+
+    def sample_of(table: pa.Table) -> NDArrayI64:
+        idx = pc.index_in(table.column("sample_token").cast(pa.string()), value_set=tokens)
+        return np.asarray(idx.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64)
+
+    cam_s = sample_of(cams)
+    det_s = sample_of(c2d)
+    ch_book = np.unique(np.concatenate([_strings(cams, "channel"), _strings(c2d, "channel")]))
+    ch_rank = np.empty(ch_book.size, dtype=np.int64)
+    ch_rank[camera_order([str(c) for c in ch_book])] = np.arange(ch_book.size)
+    cam_ch = ch_rank[np.searchsorted(ch_book, _strings(cams, "channel"))]
+    det_ch = ch_rank[np.searchsorted(ch_book, _strings(c2d, "channel"))]
+    act = np.append(active, False)  # index -1 (a sample without LiDAR rows): not active
+    det_s = np.where(act[det_s], det_s, -1)
+    sel = np.nonzero(act[cam_s])[0]
+    sel = sel[np.lexsort((sel, cam_ch[sel], cam_s[sel]))]
+    cs, cc = cam_s[sel], cam_ch[sel]
+    nch = max(int(ch_book.size), 1)
+    cam_key = cs * nch + cc
+    dup = np.zeros(ns, dtype=bool)
+    same = np.nonzero(cam_key[1:] == cam_key[:-1])[0]
+    dup[cs[same]] = True
+    det_rows = np.nonzero(det_s >= 0)[0]
+    det_key = det_s[det_rows] * nch + det_ch[det_rows]
+    pos = np.searchsorted(cam_key, det_key)
+    found = pos < cam_key.size
+    found[found] = cam_key[pos[found]] == det_key[found]
+    unknown = np.zeros(ns, dtype=bool)
+    unknown[det_s[det_rows[~found]]] = True
+    if dup.any() or unknown.any():
+        names = np.asarray(tokens.to_numpy(zero_copy_only=False), dtype=np.str_)
+        bad = _first_bad(names, dup | unknown)
+        record = str(names[bad])
+        cam_names = _strings(cams, "channel")
+        channels = [str(c) for c in cam_names[sel[cs == bad]]]
+        if dup[bad]:
             raise InputError(
                 f"expected one sensors row per camera, got channels {channels}",
                 file="sensors",
-                record=sample,
+                record=record,
                 field="channel",
             )
-        drow = det_groups.get(sample, np.zeros(0, dtype=np.int64))
-        slot = {c: i for i, c in enumerate(channels)}
-        unknown = sorted({str(c) for c in ch2[drow]} - set(slot))
-        if unknown:
-            raise InputError(
-                f"expected 2D detections of the sample's cameras {channels}, got {unknown}",
-                file="camera_2d",
-                record=sample,
-                field="channel",
-            )
-        cam_of_det = np.array([slot[str(c)] for c in ch2[drow]], dtype=np.int64)
-        batch_s = _subset_batch(batch, crow) if batch is not None and crow.size else None
-        m = match_sample(
-            boxes.subset(rows), cls3[rows], batch_s, cam_of_det, xyxy2[drow], cls2[drow], params
+        det_names = _strings(c2d, "channel")
+        got = sorted({str(c) for c in det_names[det_s == bad]} - set(channels))
+        raise InputError(
+            f"expected 2D detections of the sample's cameras {channels}, got {got}",
+            file="camera_2d",
+            record=record,
+            field="channel",
         )
-        f = fuse_sample(
-            m, cls3[rows], s3[rows], l3[rows], cls2[drow], s2[drow], l2[drow], params
-        )
-        out.score[rows] = f.score
-        out.class_name[rows] = f.class_name
-        out.source[rows] = f.source
-        has = f.match >= 0
-        det_row[rows[has]] = drow[f.match[has]]
-        out.iou[rows] = f.iou
-    # Names of the matched 2D detections and their images, for all samples at once.
-    hit = np.nonzero(det_row >= 0)[0]
-    d = det_row[hit]
-    channel = np.full(lidar.num_rows, None, dtype=object)
-    sdt = np.full(lidar.num_rows, None, dtype=object)
-    channel[hit] = ch2[d]
-    sdt[hit] = sdt2[d]
-    out.channel = list(channel)
-    out.sample_data_token = list(sdt)
-    out.camera_index[hit] = idx2[d]
+    cam_start = np.searchsorted(cs, np.arange(ns), side="left").astype(np.int64)
+    cam_count = np.searchsorted(cs, np.arange(ns), side="right").astype(np.int64) - cam_start
+    det_image = np.full(c2d.num_rows, -1, dtype=np.int64)
+    det_image[det_rows] = pos
+    first_det = np.full(ns, -1, dtype=np.int64)
+    with_det, first = np.unique(det_s[det_rows], return_index=True)
+    first_det[with_det] = det_rows[first]
+
+    book3, code3 = _encode(lidar.column("class_name"))
+    book2, code2 = _encode(c2d.column("class_name"))
+    book = np.unique(np.concatenate([book3, book2, np.array([""], dtype=np.str_)]))
+    cls3 = _recode(book, book3, code3)
+    cls2 = _recode(book, book2, code2)
+
+    rows = np.nonzero(gate3)[0]
+    sub_batch = _subset_batch(batch, sel) if batch is not None and sel.size else None
+    m = match_split(
+        boxes.subset(rows), cls3[rows], sample[rows], sub_batch, cam_start, cam_count,
+        det_image[det_rows], xyxy2[det_rows], cls2[det_rows], params,
+    )
+    projected = np.zeros(n, dtype=bool)
+    projected[rows] = m.projected
+    match = SplitMatch(projected, rows[m.row], m.cam, det_rows[m.det], m.iou, m.n_cams)
+    return LateData(book, cls3, s3, l3, gate3, sample, c2d, cls2, s2, l2, first_det[sample],
+                    match)
+
+
+def fuse_late(data: LateData, params: FusionParams, rows: NDArrayI64 | None = None) -> FusedRows:
+    """The score rules on prepared inputs: all LiDAR rows, or ``rows`` (sorted) only.
+
+    Rows failing the LiDAR gate get the rules' values too (the caller drops them).
+    """
+    m = data.match
+    sel: slice | NDArrayI64
+    pair: slice | NDArrayI64
+    if rows is None:
+        sel = slice(None)
+        pair = slice(None)
+        pair_box = m.row
+    else:
+        sel = rows
+        lo = np.searchsorted(m.row, rows, side="left")
+        hi = np.searchsorted(m.row, rows, side="right")
+        cnt = hi - lo
+        pair = np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
+        pair_box = np.repeat(np.arange(rows.size), cnt)
+    return fuse_pairs(
+        data.book, data.cls3[sel], data.s3[sel], data.l3[sel], m.projected[sel],
+        data.first_det[sel], pair_box, m.cam[pair], m.det[pair], m.iou[pair], m.n_cams,
+        data.cls2, data.s2, data.l2, params,
+    )
+
+
+def _late(
+    lidar: pa.Table,
+    camera_2d: pa.Table,
+    sensors: pa.Table,
+    params: FusionParams,
+    out: _Out,
+) -> None:
+    _fill_late(prepare_late(lidar, camera_2d, sensors, params), params, out)
+
+
+def _fill_late(data: LateData, params: FusionParams, out: _Out) -> None:
+    f = fuse_late(data, params)
+    rows = np.nonzero(data.keep)[0]
+    out.keep[rows] = True
+    out.score[rows] = f.score[rows]
+    out.book = data.book
+    out.class_code = np.where(data.keep, f.class_code, data.cls3)
+    out.source[rows] = f.source[rows]
+    out.det_row[rows] = f.det[rows]
+    out.iou[rows] = f.iou[rows]
+    out.dets = data.c2d
+    idx2 = np.asarray(data.c2d.column("detection_index").to_numpy(), dtype=np.int64)
+    hit = rows[f.det[rows] >= 0]
+    out.camera_index[hit] = idx2[f.det[hit]]
+
+
+def fuse_prepared(lidar: pa.Table, data: LateData, params: FusionParams) -> FusionResult:
+    """:func:`fuse` of a late-fusion method on inputs already prepared by :func:`prepare_late`.
+
+    Args:
+        lidar: the LiDAR table ``data`` was prepared from (conformed).
+        data: the prepared inputs (their matching parameters must be those of ``params``).
+        params: the fusion parameters.
+
+    Returns:
+        What :func:`fuse` returns for these inputs and parameters.
+    """
+    out = _Out(lidar)
+    _fill_late(data, params, out)
+    return _assemble(lidar, out, params)
 
 
 def _mmf(lidar: pa.Table, camera_3d: pa.Table, params: FusionParams, out: _Out) -> None:
@@ -365,13 +530,31 @@ def fuse(
     return _assemble(lidar, out, p)
 
 
+def _rank_in_sample(sample: NDArrayI64) -> NDArrayI64:
+    """Position of each row among the rows of its sample (in row order)."""
+    n = sample.size
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    order = np.argsort(sample, kind="stable")
+    s = sample[order]
+    start = np.r_[True, s[1:] != s[:-1]]
+    first = np.maximum.accumulate(np.where(start, np.arange(n), 0))
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n) - first
+    return rank
+
+
+def _take_strings(values: pa.Array | pa.ChunkedArray, idx: NDArrayI64) -> pa.Array:
+    """``values[idx]`` as a string array, null where ``idx < 0``."""
+    arr = values.combine_chunks() if isinstance(values, pa.ChunkedArray) else values
+    return pc.take(arr.cast(pa.string()), pa.array(idx, type=pa.int64(), mask=idx < 0))
+
+
 def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
     rows = np.nonzero(out.keep)[0]
     kept = lidar.take(pa.array(rows, type=pa.int64()))
-    tokens = _strings(kept, "sample_token")
-    new_index = np.zeros(rows.size, dtype=np.int64)
-    for idx in _groups(tokens).values():
-        new_index[idx] = np.arange(idx.size)
+    _, sample = _encode(kept.column("sample_token"))
+    new_index = _rank_in_sample(sample)
     source = out.source[rows]
     changed = ~np.isin(source, [PASSTHROUGH, NOT_PROJECTED]) | (
         (source == NOT_PROJECTED) & (p.not_projected == "unmatched")
@@ -381,15 +564,17 @@ def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
     logit_mask = changed | np.isnan(logit)
     attr = kept.column("attribute_name").combine_chunks()
     attr_mask = np.asarray(attr.is_null().to_numpy(zero_copy_only=False), dtype=bool) | relabelled
+    book = pa.array(out.book.tolist(), type=pa.string())
     det = kept
     for name, arr in (
         ("detection_index", pa.array(new_index, type=pa.int32())),
-        ("class_name", pa.array(list(out.class_name[rows]), type=pa.string())),
+        ("class_name", pc.take(book, pa.array(out.class_code[rows], type=pa.int64()))),
         ("score", pa.array(out.score[rows], type=pa.float64())),
         ("logit", pa.array(logit, type=pa.float64(), mask=logit_mask)),
         (
             "attribute_name",
-            pa.array(attr.to_pylist(), type=pa.string(), mask=attr_mask),
+            pc.if_else(pa.array(attr_mask), pa.nulls(len(attr), pa.string()),
+                       attr.cast(pa.string())),
         ),
     ):
         det = det.set_column(det.schema.get_field_index(name), name, arr)
@@ -404,18 +589,24 @@ def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
         "lt3d.fusion.config_hash": p.config_hash(),
         "lt3d.fusion.params": json.dumps(p.as_dict(), sort_keys=True),
     }
+    dr = out.det_row[rows]
+    if out.dets is not None:
+        channel = _take_strings(out.dets.column("channel"), dr)
+        sdt = _take_strings(out.dets.column("sample_data_token"), dr)
+    else:
+        channel = pa.nulls(rows.size, pa.string())
+        sdt = pa.nulls(rows.size, pa.string())
     prov = pa.table(
         {
             "sample_token": kept.column("sample_token"),
             "detection_index": pa.array(new_index, type=pa.int32()),
             "lidar_detection_index": kept.column("detection_index"),
-            "source": pa.array([SOURCES[s] for s in source], type=pa.string()),
+            "source": pc.take(pa.array(SOURCES, type=pa.string()),
+                              pa.array(source, type=pa.int64())),
             "lidar_class_name": kept.column("class_name"),
             "lidar_score": kept.column("score"),
-            "channel": pa.array([out.channel[r] for r in rows], type=pa.string()),
-            "sample_data_token": pa.array(
-                [out.sample_data_token[r] for r in rows], type=pa.string()
-            ),
+            "channel": channel,
+            "sample_data_token": sdt,
             "camera_detection_index": pa.array(ci, type=pa.int32(), mask=ci < 0),
             "iou": pa.array(iou, type=pa.float64(), mask=np.isnan(iou)),
         },

@@ -18,12 +18,13 @@ grid-searches w; the reference code (section 4b) hill-climbs a per-class linear 
 Grids are data (``data/calibration.toml``) and may be overridden. The inputs (LiDAR and camera
 cache entries, the sensors, the split's GT) are read once and never modified; each candidate is
 fused in memory from them. Projection and matching depend on none of the tuned parameters
-(tau, p, factor, w), so they are done once per split and a candidate only re-applies the
-library's score rules (:func:`lt3d.fusion.late_fusion.fuse_sample`) to the stored matches; other
-candidates go through :func:`lt3d.fusion.fuse`. A per-class step re-scores only the samples
-holding a LiDAR or 2D detection of that class (fusion is per sample and a fused box takes the
-LiDAR or the 2D class, so the class's fused boxes are exactly those) and scores only that class,
-at LCA0 (the tests check both shortcuts against a full fusion and evaluation). A final check
+(tau, p, factor, w), so they are done once per split (:func:`lt3d.fusion.api.prepare_late`) and
+a candidate only re-applies the library's score rules (:func:`lt3d.fusion.api.fuse_late`) to the
+stored matches; other candidates go through :func:`lt3d.fusion.fuse`. A per-class step
+re-scores only the LiDAR boxes of that class or matched to a 2D detection of it (a fused box
+takes the LiDAR or a matched 2D class, so the class's fused boxes are among those) and scores
+only that class against that class's GT, at LCA0 (the tests check these shortcuts against a
+full fusion and evaluation). A final check
 compares the All mAP (LCA0) of the calibrated and uncalibrated parameters on the split:
 calibration that would lower it (tuning one class can move another class's boxes, through the
 best-camera choice) is rejected: the artifact says so and its ``params`` are empty.
@@ -51,7 +52,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 
@@ -60,13 +60,14 @@ from lt3d.detections.cache import CacheEntry, DetectionCache, canonical_json
 from lt3d.errors import InputError, UnknownName
 from lt3d.fusion import api
 from lt3d.fusion.api import fuse
-from lt3d.fusion.late_fusion import fuse_sample
-from lt3d.fusion.match import SampleMatch, camera_order, match_sample
 from lt3d.fusion.params import FusionParams, resolve_params
-from lt3d.geometry.camera import CameraBatch
-from lt3d.io.store import Dataset, Store
-from lt3d.metrics.evaluate import EvalResult, evaluate_boxes
+from lt3d.io.parquet import read_columns
+from lt3d.io.store import Dataset, Store, in_split
+from lt3d.metrics.boxes import EvalBoxes
+from lt3d.metrics.curves import MetricData, calc_ap, metric_data
+from lt3d.metrics.evaluate import EvalResult, evaluate_boxes, filter_boxes, tp_errors
 from lt3d.metrics.inputs import SplitGT, boxes_from_detections, load_split_gt
+from lt3d.metrics.matching import IGNORED, TP, greedy_match, processing_order
 from lt3d.metrics.presets import EvalPreset
 from lt3d.metrics.presets import load_preset as load_eval_preset
 from lt3d.typing import NDArrayF64, NDArrayI64
@@ -297,6 +298,61 @@ def group_maps(summary: Mapping[str, Any], lca: str = "LCA0") -> dict[str, float
     return {g: float(v[lca]) for g, v in summary["groups"].items()}
 
 
+def _split_class_counts(
+    dataset: Dataset, split: str, preset: EvalPreset
+) -> tuple[NDArrayI64, int]:
+    """Annotations per evaluated class in a split, and the number of GT boxes.
+
+    What ``load_split_gt(dataset, split, preset).gt`` gives, reading only two columns.
+
+    Raises:
+        InputError: where ``load_split_gt`` would (no sample in the split, a sample without a
+            LIDAR_TOP pose, an annotation with several attributes, an unreadable table).
+    """
+    names = list(preset.class_names)
+    if (dataset.manifest.get("warnings") or {}).get("annotations_with_several_attributes"):
+        gt = load_split_gt(dataset, split, preset).gt  # its attribute check
+        cls = gt.cls[gt.cls >= 0]
+        return np.bincount(cls, minlength=len(names)).astype(np.int64), len(gt)
+    samples = dataset.read("samples")
+    samples = samples.filter(in_split(samples.column("splits"), split))
+    if samples.num_rows == 0:
+        raise InputError(f"no sample of dataset {dataset.name!r} is in split {split!r}",
+                         field="split")
+    ego = np.column_stack(
+        [samples.column(c).to_numpy() for c in ("ego_tx_m", "ego_ty_m", "ego_tz_m")]
+    )
+    if np.isnan(ego).any():
+        raise InputError("sample has no LIDAR_TOP key-frame ego pose", field="lidar_token")
+    class_col = f"class_{preset.taxonomy.replace('-', '_')}"
+    table = read_columns(dataset.table_path("annotations"), "annotations",
+                         ["sample_token", class_col], dictionary=["sample_token", class_col])
+    counts = np.zeros(len(names), dtype=np.int64)
+    n_gt = 0
+    values = pa.array(names, type=pa.string())
+    tokens = samples.column("sample_token")
+    for tok, cls in zip(table.column("sample_token").chunks, table.column(class_col).chunks,
+                        strict=True):
+        in_split_ = _positions(tok, tokens) >= 0
+        valid = np.asarray(cls.is_valid().to_numpy(zero_copy_only=False), dtype=bool)
+        n_gt += int((in_split_ & valid).sum())
+        code = _positions(cls, values)
+        code = code[in_split_ & (code >= 0)]
+        counts += np.bincount(code, minlength=len(names))
+    return counts, n_gt
+
+
+def _positions(chunk: pa.Array, values: pa.Array | pa.ChunkedArray) -> NDArrayI64:
+    """Per row of a string chunk (dictionary-encoded or not): its index in ``values``, or -1."""
+    if isinstance(chunk.type, pa.DictionaryType):
+        pos = pc.index_in(chunk.dictionary, value_set=values).fill_null(-1)
+        lut = np.append(pos.to_numpy(zero_copy_only=False).astype(np.int64), -1)
+        idx = chunk.indices.fill_null(len(chunk.dictionary)).to_numpy(zero_copy_only=False)
+        return np.asarray(lut[idx], dtype=np.int64)
+    pos = pc.index_in(chunk.cast(pa.string()), value_set=values).fill_null(-1)
+    return np.asarray(pos.to_numpy(zero_copy_only=False), dtype=np.int64)
+
+
 def class_order(inputs: FusionInputs, train_split: str) -> tuple[list[str], list[int], str]:
     """The classes by decreasing annotation count in ``train_split`` (taxonomy order on ties).
 
@@ -308,14 +364,13 @@ def class_order(inputs: FusionInputs, train_split: str) -> tuple[list[str], list
     names = list(inputs.preset.class_names)
     counted = train_split
     try:
-        gt = load_split_gt(inputs.dataset, train_split, inputs.preset).gt
+        counts, n_gt = _split_class_counts(inputs.dataset, train_split, inputs.preset)
     except InputError:
-        gt = inputs.gt.gt
+        counts, n_gt = np.zeros(len(names), dtype=np.int64), 0
+    if n_gt == 0:
         counted = inputs.split
-    if len(gt) == 0:
-        gt, counted = inputs.gt.gt, inputs.split
-    cls = gt.cls[gt.cls >= 0]
-    counts = np.bincount(cls, minlength=len(names)) if len(cls) else np.zeros(len(names))
+        cls = inputs.gt.gt.cls[inputs.gt.gt.cls >= 0]
+        counts = np.bincount(cls, minlength=len(names)).astype(np.int64)
     order = sorted(range(len(names)), key=lambda i: (-int(counts[i]), i))
     return [names[i] for i in order], [int(counts[i]) for i in order], counted
 
@@ -328,66 +383,40 @@ class _Matched:
     """The split's LiDAR boxes matched once to the 2D detections (as ``fuse`` does).
 
     The projection, gates and assignment depend on none of :data:`_RESCORABLE`, so a candidate
-    only re-applies the score rules (:func:`lt3d.fusion.late_fusion.fuse_sample`, the library's
-    own) sample by sample on the stored matches.
+    only re-applies the library's own score rules (:func:`lt3d.fusion.api.fuse_late`) to the
+    stored matches, for all boxes or for those a class's step can touch.
     """
 
-    def __init__(self, base: FusionParams, lidar: pa.Table, camera_2d: pa.Table,
-                 sensors: pa.Table) -> None:
-        p = base
-        self.tokens = api._strings(lidar, "sample_token")
-        self.cls3 = api._strings(lidar, "class_name")
-        self.s3 = api._floats(lidar, "score")
-        self.l3 = api._nullable_floats(lidar, "logit", "lidar")
-        boxes = api._boxes(lidar, "lidar")
-        self.keep = api._gate(self.s3, p.lidar_score_gate, p.lidar_score_threshold)
-        s2_all = api._floats(camera_2d, "score")
-        l2_all = api._nullable_floats(camera_2d, "logit", "camera_2d")
-        keep2 = api._gate(s2_all, p.camera_score_gate, p.camera_score_threshold)
-        c2d = camera_2d.filter(pa.array(keep2))
-        tok2 = api._strings(c2d, "sample_token")
-        ch2 = api._strings(c2d, "channel")
-        self.cls2 = api._strings(c2d, "class_name")
-        self.s2 = s2_all[keep2]
-        self.l2 = l2_all[keep2]
-        xyxy2 = np.column_stack(
-            [api._floats(c2d, f) for f in ("x1_px", "y1_px", "x2_px", "y2_px")]
-        ).reshape(-1, 4)
-        cams = sensors.filter(sensors.column("camera_intrinsic").is_valid())
-        batch = CameraBatch.from_columns(cams) if cams.num_rows else None
-        cam_ch = api._strings(cams, "channel")
-        cam_groups = api._groups(api._strings(cams, "sample_token"))
-        det_groups = api._groups(tok2)
-        none = np.zeros(0, dtype=np.int64)
-        self.samples: dict[str, tuple[NDArrayI64, SampleMatch, NDArrayI64]] = {}
-        for sample, rows_all in api._groups(self.tokens).items():
-            rows = rows_all[self.keep[rows_all]]
-            if rows.size == 0:
-                continue
-            crow = cam_groups.get(sample, none)
-            crow = crow[camera_order([str(c) for c in cam_ch[crow]])]
-            slot = {str(c): i for i, c in enumerate(cam_ch[crow])}
-            drow = det_groups.get(sample, none)
-            cam_of_det = np.array([slot[str(c)] for c in ch2[drow]], dtype=np.int64)
-            batch_s = api._subset_batch(batch, crow) if batch is not None and crow.size else None
-            m = match_sample(boxes.subset(rows), self.cls3[rows], batch_s, cam_of_det,
-                             xyxy2[drow], self.cls2[drow], p)
-            self.samples[sample] = (rows, m, drow)
+    def __init__(self, data: api.LateData) -> None:
+        self.data = data
+        self.keep = data.keep
+        self.book = data.book
+        self._rows: dict[str, NDArrayI64] = {}
 
-    def rescore(self, params: FusionParams, samples: list[str] | None = None
-                ) -> tuple[NDArrayF64, npt.NDArray[np.object_]]:
-        """Fused score and class of every LiDAR row (rows of other samples: unchanged)."""
-        score = self.s3.copy()
-        cls = self.cls3.astype(object)
-        for sample in self.samples if samples is None else samples:
-            if sample not in self.samples:
-                continue
-            rows, m, drow = self.samples[sample]
-            f = fuse_sample(m, self.cls3[rows], self.s3[rows], self.l3[rows], self.cls2[drow],
-                            self.s2[drow], self.l2[drow], params)
-            score[rows] = f.score
-            cls[rows] = f.class_name
-        return score, cls
+    def code(self, cls: str) -> int:
+        """The code of a class in the code book, -1 if no detection has it."""
+        i = int(np.searchsorted(self.book, cls))
+        return i if i < self.book.size and self.book[i] == cls else -1
+
+    def class_rows(self, cls: str) -> NDArrayI64:
+        """The gated LiDAR rows whose fused class can be ``cls``.
+
+        Those of that class or matched to a 2D detection of it (a fused box takes the LiDAR
+        class or a matched 2D class).
+        """
+        if cls not in self._rows:
+            d, c = self.data, self.code(cls)
+            hit = d.cls3 == c
+            m = d.match
+            hit[m.row[d.cls2[m.det] == c]] = True
+            self._rows[cls] = np.nonzero(hit & self.keep)[0]
+        return self._rows[cls]
+
+    def rescore(self, params: FusionParams, rows: NDArrayI64 | None = None
+                ) -> tuple[NDArrayF64, NDArrayI64]:
+        """Fused score and class code of every LiDAR row, or of ``rows`` (sorted)."""
+        f = api.fuse_late(self.data, params, rows)
+        return f.score, f.class_code
 
 
 class _Scorer:
@@ -398,7 +427,8 @@ class _Scorer:
     """
 
     def __init__(self, method: str, inputs: FusionInputs,
-                 overrides: Mapping[str, Any] | None = None) -> None:
+                 overrides: Mapping[str, Any] | None = None,
+                 prepared: tuple[pa.Table, api.LateData] | None = None) -> None:
         self.method = method
         self.inputs = inputs
         self.base = resolve_params(method, overrides)
@@ -408,6 +438,9 @@ class _Scorer:
         self.npos = {c: int((gt_cls == i).sum()) for i, c in enumerate(inputs.preset.class_names)}
         self._subsets: dict[str, tuple[pa.Table, pa.Table | None, pa.Table]] = {}
         self._class_samples: dict[str, list[str]] = {}
+        self._gt: dict[int, tuple[EvalBoxes, NDArrayI64, NDArrayI64]] = {}
+        self._present: set[str] | None = None
+        self._cboxes: dict[str, tuple[NDArrayI64, EvalBoxes]] = {}
         self.same_taxonomy = inputs.lidar_entry.taxonomy == inputs.preset.taxonomy and (
             inputs.camera_entry is None or inputs.camera_entry.taxonomy == inputs.preset.taxonomy
         )
@@ -417,18 +450,83 @@ class _Scorer:
                 and inputs.camera_entry is not None
                 and inputs.camera_entry.table == "detections_2d"):
             # The split-order table boxes_from_detections builds, so box i is LiDAR row i.
-            index = {t: i for i, t in enumerate(inputs.gt.sample_tokens)}
-            tokens = inputs.lidar.column("sample_token").to_pylist()
-            if all(t in index for t in tokens):
-                sample = np.array([index[t] for t in tokens], dtype=np.int64)
+            split_tokens = pa.array(list(inputs.gt.sample_tokens), type=pa.string())
+            found = pc.index_in(inputs.lidar.column("sample_token").cast(pa.string()),
+                                value_set=split_tokens)
+            if found.null_count == 0:
+                sample = np.asarray(found.to_numpy(zero_copy_only=False), dtype=np.int64)
                 det = inputs.lidar.column("detection_index").to_numpy()
-                lidar = inputs.lidar.take(pa.array(np.lexsort((det, sample))))
+                order = np.lexsort((det, sample))
+                lidar = inputs.lidar.take(pa.array(order))
                 boxes = boxes_from_detections(lidar, inputs.gt, self.lca0,
                                               inputs.lidar_entry.taxonomy, "lidar").boxes
                 if len(boxes) == lidar.num_rows:
                     self.boxes = boxes
-                    self.matched = _Matched(self.base, lidar, cam, inputs.sensors)
-                    self.code = {c: i for i, c in enumerate(self.lca0.class_names)}
+                    if prepared is not None and np.array_equal(order, np.arange(order.size)):
+                        self.matched = _Matched(prepared[1])  # the same rows, matched
+                    else:
+                        self.matched = _Matched(api.prepare_late(lidar, cam, inputs.sensors,
+                                                                    self.base))
+                    # Evaluation class code of each code-book class (-1: not evaluated).
+                    names = list(self.lca0.class_names)
+                    self.code = np.array([names.index(str(c)) if str(c) in names else -1
+                                          for c in self.matched.book], dtype=np.int64)
+
+    def _class_gt(self, idx: int) -> tuple[EvalBoxes, NDArrayI64, NDArrayI64]:
+        """The split's GT of one class kept by the filters, and each sample's run of it."""
+        if idx not in self._gt:
+            gt = self.inputs.gt
+            boxes = gt.gt.subset(np.nonzero(gt.gt.cls == idx)[0])
+            boxes = boxes.subset(filter_boxes(boxes, gt.racks, self.lca0))
+            n = np.arange(len(gt.sample_tokens))
+            start = np.searchsorted(boxes.sample, n, side="left").astype(np.int64)
+            end = np.searchsorted(boxes.sample, n, side="right").astype(np.int64)
+            self._gt[idx] = (boxes, start, end)
+        return self._gt[idx]
+
+    def _class_boxes(self, cls: str, idx: int) -> tuple[NDArrayI64, EvalBoxes]:
+        """The rows a step on ``cls`` re-scores, and their boxes (class ``cls``).
+
+        The rows whose fused class can be ``cls``, less those the filters drop as boxes of
+        ``cls``.
+        """
+        if cls not in self._cboxes:
+            assert self.matched is not None
+            rows = self.matched.class_rows(cls)
+            boxes = replace(self.boxes.subset(rows), cls=np.full(rows.size, idx, dtype=np.int64))
+            kept = np.nonzero(filter_boxes(boxes, self.inputs.gt.racks, self.lca0))[0]
+            self._cboxes[cls] = (rows[kept], boxes.subset(kept))
+        return self._cboxes[cls]
+
+    def _lca0_ap(self, pred: EvalBoxes, idx: int, cls: str) -> float:
+        """``evaluate_boxes(pred, gt, lca0).summary["mean_dist_aps"][cls]``, for one class.
+
+        ``pred``: predictions of that class only, all kept by the filters. The same arithmetic
+        on that class alone: the greedy match at each distance (LCA0: against the class's GT
+        only), the curves, the AP.
+        """
+        p = self.lca0
+        gt, start, end = self._class_gt(idx)
+        rows = np.nonzero(pred.cls == idx)[0]
+        rows = rows[processing_order(pred.score[rows])]
+        fine = np.ones(len(gt), dtype=bool)
+        npos = len(gt)
+        period = p.tax.info[cls].yaw_period_rad
+        aps = []
+        for d in p.dist_ths:
+            status, match, dist = greedy_match(pred.sample[rows], pred.xyz[rows, :2],
+                                               gt.xyz[:, :2], fine, None, start, end, d)
+            is_tp = status == TP
+            if npos == 0 or not is_tp.any():
+                md = MetricData.no_predictions()
+            else:
+                keep = status != IGNORED
+                tp_p = rows[is_tp]
+                errs = tp_errors(pred, gt, tp_p, match[is_tp], dist[is_tp], period)
+                md = metric_data(is_tp[keep].astype(float), pred.score[rows][keep], npos, errs,
+                                 pred.score[tp_p])
+            aps.append(calc_ap(md, p.min_recall, p.min_precision))
+        return float(np.mean(aps))
 
     def _fast(self, params: Mapping[str, Any]) -> bool:
         return self.matched is not None and set(params) <= _RESCORABLE
@@ -461,18 +559,30 @@ class _Scorer:
         return self._subsets[cls]
 
     def has_detections(self, cls: str) -> bool:
-        return bool(self._subset(cls)[0].num_rows > 0)
+        """Whether some sample with LiDAR rows has a LiDAR or camera detection of ``cls``."""
+        if self._present is None:
+            inp = self.inputs
+            if not self.same_taxonomy:
+                self._present = set(inp.preset.class_names) if inp.lidar.num_rows else set()
+            else:
+                found = set(pc.unique(inp.lidar.column("class_name")).to_pylist())
+                if inp.camera is not None:
+                    cam = inp.camera.filter(pc.is_in(
+                        inp.camera.column("sample_token"),
+                        value_set=pc.unique(inp.lidar.column("sample_token"))))
+                    found |= set(pc.unique(cam.column("class_name")).to_pylist())
+                self._present = found
+        return cls in self._present
 
     def class_ap(self, params: Mapping[str, Any], cls: str) -> float:
         self.candidates += 1
         idx = self.lca0.class_names.index(cls)
         if self._fast(params):
             assert self.matched is not None
-            score, names = self.matched.rescore(resolve_params(self.method, params),
-                                                self._samples(cls))
-            mask = self.matched.keep & (names == cls)
-            boxes = replace(self.boxes, score=score,
-                            cls=np.full(len(score), idx, dtype=np.int64)).subset(mask)
+            rows, boxes = self._class_boxes(cls, idx)
+            score, code = self.matched.rescore(resolve_params(self.method, params), rows)
+            sel = code == self.matched.code(cls)
+            return self._lca0_ap(replace(boxes.subset(sel), score=score[sel]), idx, cls)
         else:
             lidar, camera, sensors = self._subset(cls)
             fused = _fuse_tables(self.method, lidar, camera, self.inputs.camera_entry, sensors,
@@ -489,9 +599,9 @@ class _Scorer:
         self.candidates += 1
         if self._fast(params):
             assert self.matched is not None
-            score, names = self.matched.rescore(resolve_params(self.method, params))
-            code = np.array([self.code[str(c)] for c in names], dtype=np.int64)
-            boxes = replace(self.boxes, score=score, cls=code).subset(self.matched.keep)
+            score, code = self.matched.rescore(resolve_params(self.method, params))
+            boxes = replace(self.boxes, score=score, cls=self.code[code]).subset(
+                self.matched.keep)
             res = evaluate_boxes(boxes, self.inputs.gt, self.lca0)
         else:
             res = self.inputs.evaluate(self.inputs.fuse(self.method, params), self.lca0)
@@ -688,14 +798,28 @@ def calibrate(
         log.info("%s: cached", key)
         return CalibrationResult(key, path, "cached", found.artifact)
     # The full fusion first: it validates the inputs (``fuse``'s errors) before any shortcut.
-    before = group_maps(inputs.evaluate(inputs.fuse(method, overrides or None)).summary)
+    prepared: tuple[pa.Table, api.LateData] | None = None
+    if inputs.camera is not None:
+        # What ``inputs.fuse`` does, keeping the matches for the search and the final fusion.
+        lidar = api._conform(inputs.lidar, "detections_3d", "lidar")
+        api._finite(lidar, ("score",), "lidar")
+        camera = api._conform(inputs.camera, "detections_2d", "camera_2d")
+        prepared = (lidar, api.prepare_late(lidar, camera, inputs.sensors, base))
+        fused = api.fuse_prepared(prepared[0], prepared[1], base).detections
+    else:
+        fused = inputs.fuse(method, overrides or None)
+    before = group_maps(inputs.evaluate(fused).summary)
     order, counts, counted = class_order(inputs, train_split)
-    scorer = _Scorer(method, inputs, overrides)
+    scorer = _Scorer(method, inputs, overrides, prepared)
     if base.calibration == "temperature":
         tuned, steps = _tune_temperature(scorer, base, order, g, overrides)
     else:
         tuned, steps = _tune_linear(scorer, base, order, g, overrides)
-    after = group_maps(inputs.evaluate(inputs.fuse(method, tuned)).summary)
+    if prepared is not None:  # the tuned parameters change no match
+        fused = api.fuse_prepared(prepared[0], prepared[1], resolve_params(method, tuned))
+        after = group_maps(inputs.evaluate(fused.detections).summary)
+    else:
+        after = group_maps(inputs.evaluate(inputs.fuse(method, tuned)).summary)
     accepted = not after["All"] < before["All"]
     doc = {
         "schema": SCHEMA,

@@ -167,3 +167,124 @@ def fuse_sample(
         match[r] = m.match[r, b]
         iou[r] = m.iou[r, b]
     return FusedSample(score, class_name, source, camera, match, iou)
+
+
+@dataclass(frozen=True)
+class FusedRows:
+    """The late-fusion result of LiDAR boxes of many samples (:func:`fuse_pairs`).
+
+    Attributes:
+        score: (N,) fused score.
+        class_code: (N,) fused class (a code of the code book given).
+        source: (N,) provenance code (index into :data:`SOURCES`).
+        det: (N,) the chosen 2D detection (a row of the 2D arrays given), -1 if none.
+        iou: (N,) IoU of the chosen match, NaN if none.
+    """
+
+    score: NDArrayF64
+    class_code: NDArrayI64
+    source: NDArrayI64
+    det: NDArrayI64
+    iou: NDArrayF64
+
+
+def fuse_pairs(
+    names: npt.ArrayLike,
+    class_3d: NDArrayI64,
+    scores_3d: NDArrayF64,
+    logits_3d: NDArrayF64,
+    projected: NDArrayBool,
+    first_det: NDArrayI64,
+    pair_box: NDArrayI64,
+    pair_cam: NDArrayI64,
+    pair_det: NDArrayI64,
+    pair_iou: NDArrayF64,
+    n_cams: int,
+    class_2d: NDArrayI64,
+    scores_2d: NDArrayF64,
+    logits_2d: NDArrayF64,
+    params: FusionParams,
+) -> FusedRows:
+    """:func:`fuse_sample`'s rules for the boxes of many samples at once, by matched pair.
+
+    The same values as :func:`fuse_sample` run sample by sample, bit for bit (the same
+    element-wise arithmetic; the best camera by ``argmax`` over a (boxes, cameras) grid).
+
+    Args:
+        names: the class code book (``class_3d`` and ``class_2d`` index it).
+        class_3d: (N,) LiDAR class codes.
+        scores_3d: (N,) LiDAR scores.
+        logits_3d: (N,) LiDAR logits, NaN where none.
+        projected: (N,) the box projects into some camera.
+        first_det: (N,) the first 2D detection of the box's sample, -1 if none (what the
+            per-sample rule reads for a box whose best camera has no match: only when every
+            candidate score is ``-inf``).
+        pair_box: (K,) box of each matched pair (pairs sorted by box, then camera).
+        pair_cam: (K,) camera of the pair within its sample (tie-break order).
+        pair_det: (K,) the pair's 2D detection.
+        pair_iou: (K,) the pair's IoU.
+        n_cams: number of cameras of the sample with the most (> every ``pair_cam``).
+        class_2d: (M,) 2D class codes.
+        scores_2d: (M,) 2D scores.
+        logits_2d: (M,) 2D logits, NaN where none.
+        params: the fusion parameters.
+
+    Returns:
+        Per box: score, class code, source, chosen 2D detection and its IoU.
+    """
+    book = np.asarray(names).astype(np.str_)
+    s3 = np.asarray(scores_3d, dtype=np.float64)
+    n = s3.shape[0]
+    down = projected | (params.not_projected == "unmatched")
+    score = np.where(down, s3 * params.w, s3)
+    source = np.where(projected, UNMATCHED, NOT_PROJECTED).astype(np.int64)
+    class_code = np.asarray(class_3d, dtype=np.int64).copy()
+    det = np.full(n, -1, dtype=np.int64)
+    iou = np.full(n, np.nan)
+    if pair_box.size == 0:
+        return FusedRows(score, class_code, source, det, iou)
+    # The boxes with a match, and their pairs' values.
+    boxes, inv = np.unique(pair_box, return_inverse=True)
+    c3 = class_3d[boxes]
+    prior_book = class_values(params, "prior", book)
+    prior = prior_book[c3]
+    c2 = class_2d[pair_det]
+    agree = c2 == c3[inv]
+    s2 = scores_2d[pair_det]
+    if params.calibration == "temperature":
+        l2 = score_logit(s2, logits_2d[pair_det]) / class_values(params, "tau_2d", book)[c2]
+        l3 = score_logit(s3[boxes], logits_3d[boxes]) / class_values(params, "tau_3d", book)[c3]
+        a = sigmoid(l2)
+        lp = np.log(prior / (1.0 - prior))
+        fused = sigmoid(l2 + l3[inv] - lp[inv])
+    else:
+        a = class_values(params, "factor", book)[c2] * s2
+        fused = bayes_fuse(a, s3[boxes][inv], prior[inv])
+    relabel = a if params.disagreement == "relabel_calibrated" else s2
+    cand = np.where(agree, fused, relabel)
+    nb = boxes.size
+    grid = np.full((nb, max(n_cams, 1)), -np.inf)
+    grid[inv, pair_cam] = cand
+    at = np.full(grid.shape, -1, dtype=np.int64)
+    at[inv, pair_cam] = np.arange(pair_box.size)
+    best = np.argmax(grid, axis=1)
+    k = at[np.arange(nb), best]
+    score[boxes] = grid[np.arange(nb), best]
+    hit = k >= 0
+    kk = np.where(hit, k, 0)
+    chosen_cls = np.where(hit, c2[kk], -1)
+    if not hit.all():  # every candidate -inf and the first camera unmatched: its dummy column
+        miss = np.nonzero(~hit)[0]
+        fd = first_det[boxes[miss]]
+        dummy = np.where(fd >= 0, class_2d[np.maximum(fd, 0)], -1)
+        if (fd < 0).any():  # no 2D detection in the sample: the per-sample rule's class ""
+            empty = np.nonzero(book == "")[0]
+            code = int(empty[0]) if empty.size else -2
+            dummy = np.where(fd >= 0, dummy, code)
+        chosen_cls[miss] = dummy
+    relabelled = chosen_cls != c3
+    source[boxes] = np.where(relabelled, RELABELLED, FUSED)
+    class_code[boxes] = np.where(relabelled, chosen_cls, c3)
+    det[boxes] = np.where(hit, pair_det[kk], -1)
+    iou[boxes] = np.where(hit, pair_iou[kk], np.nan)
+    return FusedRows(score, class_code, source, det, iou)

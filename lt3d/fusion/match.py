@@ -7,6 +7,10 @@ matches are one-to-one and optimal: :func:`assign` maximises the sum over matche
 IoU (``objective="iou"``) or of ``IoU - threshold`` (``"iou_minus_threshold"``: the reference's
 Jonker-Volgenant on the cost ``1 - IoU`` with cost limit ``1 - threshold``). Among solutions of
 equal total (to 1e-9), the one matching the lower LiDAR indices wins.
+
+This is the rule as it reads; :func:`lt3d.fusion.fuse` runs it on all samples at once
+(:mod:`lt3d.fusion.batch`), with the same results bit for bit (``tests/lt3d/fusion/test_batch.py``
+compares the two).
 """
 
 from __future__ import annotations

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from lt3d.geometry.kernels import corners_kernel
 from lt3d.geometry.se3 import SE3, ColumnSource, quat_to_rotmat, rotmat_to_quat
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
@@ -99,9 +100,37 @@ def box_corners(
         )
     if c.shape[0] == 0:
         return np.zeros((0, 8, 3))
-    local = CORNER_SIGNS[None, :, :] * (s[:, None, :] / 2)  # (N, 8, 3)
     r = quat_to_rotmat(q)  # (N, 3, 3)
+    if c.shape[0] >= _KERNEL_MIN and _kernel_agrees():
+        out = np.empty((c.shape[0], 8, 3))
+        corners_kernel(np.ascontiguousarray(r), np.ascontiguousarray(s), np.ascontiguousarray(c),
+                       np.ascontiguousarray(CORNER_SIGNS), out)
+        return out
+    return _corners_numpy(r, s, c)
+
+
+def _corners_numpy(r: NDArrayF64, s: NDArrayF64, c: NDArrayF64) -> NDArrayF64:
+    local = CORNER_SIGNS[None, :, :] * (s[:, None, :] / 2)  # (N, 8, 3)
     return np.asarray(np.einsum("nij,nkj->nki", r, local) + c[:, None, :], dtype=np.float64)
+
+
+#: Boxes from which :func:`box_corners` uses the compiled loop (the same bits, checked once).
+_KERNEL_MIN = 256
+_KERNEL_AGREES: list[bool] = []
+
+
+def _kernel_agrees() -> bool:
+    """Whether the compiled corner loop gives numpy's bits here (checked once per process)."""
+    if not _KERNEL_AGREES:
+        rng = np.random.default_rng(2024)
+        n = 4096
+        c = rng.normal(0.0, 1000.0, (n, 3))
+        s = rng.uniform(0.1, 15.0, (n, 3))
+        r = quat_to_rotmat(rng.normal(size=(n, 4)))
+        out = np.empty((n, 8, 3))
+        corners_kernel(r, s, c, np.ascontiguousarray(CORNER_SIGNS), out)
+        _KERNEL_AGREES.append(bool(np.array_equal(out, _corners_numpy(r, s, c))))
+    return _KERNEL_AGREES[0]
 
 
 @dataclass(frozen=True, eq=False)

@@ -42,6 +42,7 @@ import numpy as np
 import numpy.typing as npt
 
 from lt3d.geometry.boxes import BOX_EDGES, Boxes3D
+from lt3d.geometry.kernels import candidate_pairs_kernel, project_pairs_kernel
 from lt3d.geometry.se3 import SE3, ColumnSource, poses_from_columns
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
@@ -542,6 +543,191 @@ class CameraBatch:
             truncate=truncate,
             hull=hull,
         )
+
+
+#: Slack of :func:`candidate_pairs`' sphere tests, metres (far above the rounding of the exact
+#: projection, far below any box's size): a pair is dropped only if it misses by more.
+CANDIDATE_MARGIN_M = 1e-3
+
+
+def candidate_pairs(
+    batch: CameraBatch,
+    center_m: npt.ArrayLike,
+    radius_m: npt.ArrayLike,
+    cam_start: npt.ArrayLike,
+    cam_count: npt.ArrayLike,
+    *,
+    rule: ProjectionRule = "clip",
+    near_m: float = NEAR_M,
+    min_depth_m: float = REFERENCE_MIN_DEPTH_M,
+) -> tuple[NDArrayI64, NDArrayI64]:
+    """The (box, camera) pairs that may project, for boxes each seen by a run of cameras.
+
+    Box ``i`` is paired with the cameras ``cam_start[i] .. cam_start[i] + cam_count[i] - 1`` of
+    ``batch``, in that order, less the pairs that certainly do not project under ``rule``: those
+    whose bounding sphere (centre ``center_m[i]``, radius ``radius_m[i]``, which must hold the
+    box) lies, by more than :data:`CANDIDATE_MARGIN_M`, behind the near plane (``clip``) or the
+    minimum depth (``reference``), or beyond one of the four planes through the optical centre and
+    an image border. Every point of such a box projects outside the image on that side, so its
+    2D box (either rule, clamped or hull, truncated or not) has no area: projecting only the
+    returned pairs gives the same valid boxes as projecting all of them.
+
+    Args:
+        batch: the cameras.
+        center_m: (N, 3) box centres, global frame.
+        radius_m: (N,) radius of a sphere around each centre holding the box.
+        cam_start: (N,) first camera of each box.
+        cam_count: (N,) number of cameras of each box.
+        rule: ``"clip"`` or ``"reference"``.
+        near_m: near plane of ``clip``.
+        min_depth_m: minimum corner depth of ``reference``.
+
+    Returns:
+        ``(box, camera)`` index arrays, by box then camera.
+    """
+    c = np.ascontiguousarray(center_m, dtype=np.float64).reshape(-1, 3)
+    n = c.shape[0]
+    r = np.ascontiguousarray(radius_m, dtype=np.float64).reshape(n)
+    start = np.ascontiguousarray(cam_start, dtype=np.int64).reshape(n)
+    count = np.ascontiguousarray(cam_count, dtype=np.int64).reshape(n)
+    if n and (start.min() < 0 or (start + count).max() > len(batch) or count.min() < 0):
+        raise ValueError(f"cam_start/cam_count: expected runs within [0, {len(batch)})")
+    depth = near_m if rule == "clip" else min_depth_m
+    total = int(count.sum())
+    out_box = np.empty(total, dtype=np.int64)
+    out_cam = np.empty(total, dtype=np.int64)
+    m = candidate_pairs_kernel(
+        c, r, start, count,
+        np.ascontiguousarray(batch.cam_SE3_global_rotation),
+        np.ascontiguousarray(batch.cam_SE3_global_translation),
+        np.ascontiguousarray(batch.intrinsics),
+        batch.width_px.astype(np.float64), batch.height_px.astype(np.float64),
+        float(depth), CANDIDATE_MARGIN_M, out_box, out_cam,
+    )
+    return out_box[:m], out_cam[:m]
+
+
+def project_box_pairs(
+    batch: CameraBatch,
+    corners_global: NDArrayF64,
+    box_index: npt.ArrayLike,
+    camera_index: npt.ArrayLike,
+    *,
+    rule: ProjectionRule = "clip",
+    near_m: float = NEAR_M,
+    min_depth_m: float = REFERENCE_MIN_DEPTH_M,
+    truncate: bool = False,
+    hull: bool = False,
+) -> Projection2D:
+    """``batch.project_pairs(corners_global[box_index], camera_index, ...)``, compiled.
+
+    The same values, bit for bit (:mod:`lt3d.geometry.kernels`; checked once per process
+    against :meth:`CameraBatch.project_pairs`, which is used instead where the check fails, and
+    for ``hull=True``), without building the gathered corner arrays.
+
+    Args:
+        batch: the cameras.
+        corners_global: (N, 8, 3) corners, global frame.
+        box_index: (P,) box of each pair.
+        camera_index: (P,) camera of each pair.
+        rule: ``"clip"`` or ``"reference"`` (module docstring).
+        near_m: near plane of ``clip``, metres.
+        min_depth_m: minimum corner depth of ``reference``, metres.
+        truncate: truncate pixel coordinates toward zero before the min/max.
+        hull: take the bounds of the projected points' convex hull cut to the image.
+
+    Returns:
+        (P, 4) xyxy pixels (NaN where not valid) and (P,) valid.
+    """
+    c = np.ascontiguousarray(_corners_of(corners_global))
+    b = np.ascontiguousarray(box_index, dtype=np.int64).reshape(-1)
+    idx = np.ascontiguousarray(camera_index, dtype=np.int64).reshape(-1)
+    if b.shape != idx.shape:
+        raise ValueError(f"camera_index: expected shape {b.shape}, got {idx.shape}")
+    if b.size and (b.min() < 0 or b.max() >= c.shape[0]):
+        raise ValueError(f"box_index: expected values in [0, {c.shape[0]}), got out of range")
+    if idx.size and (idx.min() < 0 or idx.max() >= len(batch)):
+        raise ValueError(f"camera_index: expected values in [0, {len(batch)}), got out of range")
+    if hull or not _kernel_agrees():
+        return batch.project_pairs(c[b], idx, rule=rule, near_m=near_m,
+                                   min_depth_m=min_depth_m, truncate=truncate, hull=hull)
+    if not np.isfinite(c).all():
+        raise ValueError("corners: expected finite values, got NaN or inf")
+    if rule == "clip":
+        if not near_m > 0:
+            raise ValueError(f"near_m: expected > 0, got {near_m}")
+        depth = float(near_m)
+    elif rule == "reference":
+        if not min_depth_m >= 0:
+            raise ValueError(f"min_depth_m: expected >= 0, got {min_depth_m}")
+        depth = float(min_depth_m)
+    else:
+        raise ValueError(f"rule: expected 'clip' or 'reference', got {rule!r}")
+    return _kernel_project(batch, c, b, idx, rule == "clip", depth, truncate)
+
+
+def _kernel_project(
+    batch: CameraBatch,
+    corners: NDArrayF64,
+    box: NDArrayI64,
+    cam: NDArrayI64,
+    clip: bool,
+    depth: float,
+    truncate: bool,
+) -> Projection2D:
+    xyxy = np.empty((box.size, 4))
+    valid = np.empty(box.size, dtype=bool)
+    project_pairs_kernel(
+        corners, box, cam,
+        np.ascontiguousarray(batch.cam_SE3_global_rotation),
+        np.ascontiguousarray(batch.cam_SE3_global_translation),
+        np.ascontiguousarray(batch.intrinsics),
+        batch.width_px.astype(np.float64), batch.height_px.astype(np.float64),
+        np.ascontiguousarray(BOX_EDGES), clip, depth, bool(truncate), xyxy, valid,
+    )
+    return Projection2D(xyxy, valid)
+
+
+_KERNEL_AGREES: list[bool] = []
+
+
+def _kernel_agrees() -> bool:
+    """Whether the compiled projection gives numpy's bits here (checked once per process)."""
+    if not _KERNEL_AGREES:
+        rng = np.random.default_rng(12345)
+        ncam, n = 6, 4000
+        yaw = rng.uniform(-np.pi, np.pi, ncam)
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        # Cameras looking along +-x/+-y (camera z = ground heading), at random positions.
+        r = np.zeros((ncam, 3, 3))
+        r[:, 0, 0], r[:, 0, 1] = sy, -cy
+        r[:, 1, 2] = -1.0
+        r[:, 2, 0], r[:, 2, 1] = cy, sy
+        t = rng.normal(0.0, 100.0, (ncam, 3))
+        k = np.tile(np.eye(3), (ncam, 1, 1))
+        k[:, 0, 0] = k[:, 1, 1] = rng.uniform(500.0, 1500.0, ncam)
+        k[:, 0, 2], k[:, 1, 2] = 800.0, 450.0
+        batch = CameraBatch(k, r, t, np.full(ncam, 1600), np.full(ncam, 900))
+        cam = rng.integers(0, ncam, n)
+        eye = -np.einsum("nji,nj->ni", r[cam], t[cam])  # the camera centres, global frame
+        centre = eye + rng.normal(0.0, 8.0, (n, 3))
+        size = rng.uniform(0.3, 12.0, (n, 3))
+        yaw_b = rng.uniform(-np.pi, np.pi, n)
+        quat = np.column_stack([np.cos(yaw_b / 2), np.zeros(n), np.zeros(n), np.sin(yaw_b / 2)])
+        corners = Boxes3D(centre, size, quat).corners()
+        box = np.arange(n)
+        ok = True
+        rules: tuple[tuple[ProjectionRule, bool], ...] = (
+            ("clip", False), ("reference", True), ("reference", False))
+        for rule, trunc in rules:
+            want = batch.project_pairs(corners, cam, rule=rule, truncate=trunc)
+            clip = rule == "clip"
+            got = _kernel_project(batch, corners, box, cam, clip,
+                                  NEAR_M if clip else REFERENCE_MIN_DEPTH_M, trunc)
+            ok &= bool(np.array_equal(want.valid, got.valid)) and bool(
+                np.array_equal(want.xyxy, got.xyxy, equal_nan=True))
+        _KERNEL_AGREES.append(ok)
+    return _KERNEL_AGREES[0]
 
 
 def project_boxes_to_cameras(

@@ -188,3 +188,24 @@ def test_cli_calibrate(world: dict[str, str], tmp_path: Path) -> None:
                                   "--lidar", world["lidar"], "--camera", world["camera-3d"],
                                   "--store", world["store"]])
     assert r.exit_code == 2
+
+
+def test_split_class_counts_are_the_gt_counts(world: dict[str, str]) -> None:
+    """The class order reads two columns; the counts are those of the split's GT."""
+    import numpy as np
+
+    from lt3d.fusion.calibrate import _split_class_counts
+    from lt3d.io.store import Store
+    from lt3d.metrics.inputs import load_split_gt
+    from lt3d.metrics.presets import load_preset
+
+    ds = Store(world["store"]).open_dataset("synth")
+    preset = load_preset("lt3d")
+    for split in ("mini_train", SPLIT):
+        gt = load_split_gt(ds, split, preset).gt
+        counts, n_gt = _split_class_counts(ds, split, preset)
+        assert n_gt == len(gt) > 0
+        assert counts.tolist() == np.bincount(gt.cls[gt.cls >= 0],
+                                              minlength=len(preset.class_names)).tolist()
+    with pytest.raises(InputError):
+        _split_class_counts(ds, "no-such-split", preset)
