@@ -14,6 +14,18 @@ Rows, each evaluated in memory under the ``lt3d`` preset on the same split:
 Like the paper's, the rows after MMF are not stacked on MMF: each fusion starts from the LiDAR
 detections. Rows 4 and 5 are tuned on the evaluated split (the paper tunes on val and reports
 val), so they are optimistic estimates of what the calibration gives on unseen data.
+
+:func:`matching_grid` is the paper's second analysis, camera detector (2D or 3D) by matching
+(image plane or 3D), each cell fused from the LiDAR detections with the presets' uncalibrated
+values and evaluated like the rows above:
+
+* 2D detector, image-plane IoU: ``mmlf``;
+* 2D detector, 3D centre distance: ``mmlf-3d`` (2D boxes inflated with the key-frame LiDAR
+  points);
+* 3D detector, 3D centre distance: ``mmlf-3d`` with the camera-3D boxes' own centres instead of
+  inflated ones (each box taking part in every camera it projects into);
+* 3D detector, image plane: ``mmlf`` on the camera-3D boxes projected into each camera as 2D
+  boxes (:func:`lt3d.fusion.camera3d.camera_3d_as_2d`).
 """
 
 from __future__ import annotations
@@ -24,8 +36,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import pyarrow.compute as pc
+
 from lt3d.errors import InputError
+from lt3d.fusion.api import fuse
 from lt3d.fusion.calibrate import calibrate, load_inputs
+from lt3d.fusion.camera3d import camera_3d_as_2d
+from lt3d.fusion.points import LIDAR_CHANNEL, load_points
 from lt3d.io.store import Store
 
 ROW_NAMES = ("LiDAR only", "+ MMF", "+ MMLF", "+ calibration", "+ probabilistic fusion")
@@ -144,4 +161,111 @@ def format_table(rows: list[AblationRow]) -> str:
     for r in rows:
         cells = [f"{100 * x:.1f}" if math.isfinite(x) else "n/a" for x in r.numbers()]
         lines.append(f"| {r.name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+#: The grid's cells: (camera detector, matching, how the cell is fused).
+GRID_CELLS = (
+    ("2D", "image-plane IoU", "mmlf"),
+    ("2D", "3D centre distance", "mmlf-3d"),
+    ("3D", "3D centre distance", "mmlf-3d (camera-3D centres)"),
+    ("3D", "image-plane IoU", "mmlf (camera-3D boxes projected)"),
+)
+
+
+@dataclass(frozen=True)
+class GridRow:
+    """One cell of the matching grid (mAP values in [0, 1]).
+
+    Attributes:
+        detector: the camera detector, ``2D`` or ``3D``.
+        matching: ``image-plane IoU`` or ``3D centre distance``.
+        method: how the cell is fused (:data:`GRID_CELLS`).
+        all: mean LCA0 AP over all classes.
+        many: over the Many classes.
+        medium: over the Medium classes.
+        few: over the Few classes.
+    """
+
+    detector: str
+    matching: str
+    method: str
+    all: float
+    many: float
+    medium: float
+    few: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly."""
+        return asdict(self)
+
+    def numbers(self) -> tuple[float, ...]:
+        """All, Many, Medium, Few."""
+        return (self.all, self.many, self.medium, self.few)
+
+
+def matching_grid(
+    dataset: str,
+    split: str,
+    lidar: str,
+    camera_2d: str,
+    camera_3d: str,
+    store: Store | str | Path | None = None,
+) -> list[GridRow]:
+    """The camera detector x matching grid (module docstring) on ``split``.
+
+    Args:
+        dataset: the dataset.
+        split: the evaluated split.
+        lidar: cache key of the LiDAR 3D detections.
+        camera_2d: cache key of the 2D detections.
+        camera_3d: cache key of the camera-3D detections.
+        store: the store.
+
+    Returns:
+        The cells in :data:`GRID_CELLS` order.
+
+    Raises:
+        InputError: a camera key of the wrong kind; a sample without its LIDAR_TOP row or
+            point file.
+        UnknownName: an unknown dataset or key.
+    """
+    st = store if isinstance(store, Store) else Store(store)
+    inputs = load_inputs(dataset, split, lidar, camera_2d, st)
+    if inputs.camera_entry is None or inputs.camera_entry.table != "detections_2d":
+        raise InputError("expected 2D detections", record=camera_2d, field="camera_2d")
+    cam3 = load_inputs(dataset, split, lidar, camera_3d, st)
+    if cam3.camera_entry is None or cam3.camera_entry.table != "detections_3d":
+        raise InputError("expected camera 3D detections", record=camera_3d, field="camera_3d")
+    assert inputs.camera is not None and cam3.camera is not None
+    samples = inputs.lidar.column("sample_token").unique()
+    sens = inputs.dataset.read("sensors").filter(pc.field("sample_token").isin(samples))
+    cams = sens.filter(pc.field("modality") == "camera")
+    sens = sens.filter((pc.field("modality") == "camera")
+                       | (pc.field("channel") == LIDAR_CHANNEL))
+    with_dets = set(inputs.camera.column("sample_token").unique().to_pylist())
+    tokens = sorted(str(t) for t in samples.to_pylist() if t in with_dets)
+    points = load_points(inputs.dataset.dataroot, sens, tokens)
+    as2d = camera_3d_as_2d(cam3.camera.filter(pc.field("sample_token").isin(samples)), cams)
+    fused = (
+        fuse("mmlf", inputs.lidar, inputs.camera, None, cams),
+        fuse("mmlf-3d", inputs.lidar, inputs.camera, None, sens, points=points),
+        fuse("mmlf-3d", inputs.lidar, as2d.detections, None, sens, det_centers=as2d.centers),
+        fuse("mmlf", inputs.lidar, as2d.detections, None, cams),
+    )
+    rows = []
+    for (detector, matching, method), res in zip(GRID_CELLS, fused, strict=True):
+        g = inputs.evaluate(res.detections).summary["groups"]
+        rows.append(GridRow(detector, matching, method, *(
+            float(g[k]["LCA0"]) for k in ("All", "Many", "Medium", "Few"))))
+    return rows
+
+
+def format_grid(rows: list[GridRow]) -> str:
+    """The grid as a Markdown table (mAP in percent)."""
+    lines = ["| camera detector | matching | method | All | Many | Medium | Few |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cells = [f"{100 * x:.1f}" if math.isfinite(x) else "n/a" for x in r.numbers()]
+        lines.append(f"| {r.detector} | {r.matching} | {r.method} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -14,12 +14,17 @@ table of the fused detections, in the LiDAR table's row order less the deleted o
 MMF), with ``detection_index`` renumbered per sample; and a ``provenance`` table
 (:data:`PROVENANCE`) with one row per output row. Where the score changed, ``logit`` is null;
 a relabelled detection takes the 2D class and a null ``attribute_name``.
+
+``mmlf-3d`` (``match_mode = "center_3d"``) matches by BEV centre distance instead of IoU: the 2D
+detections are inflated to 3D with each sample's key-frame LiDAR points (``points``;
+:mod:`lt3d.fusion.inflate`), or given 3D centres (``det_centers``), and matched per camera by
+:func:`lt3d.fusion.batch.match_split_center`; the score rules are the same.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -27,7 +32,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from lt3d.errors import InputError, SchemaError
-from lt3d.fusion.batch import SplitMatch, match_split
+from lt3d.fusion.batch import SplitMatch, match_split, match_split_center
+from lt3d.fusion.cameras import camera_rows
+from lt3d.fusion.inflate import camera_SE3_lidar, inflate_boxes
 from lt3d.fusion.late_fusion import (
     NOT_PROJECTED,
     PASSTHROUGH,
@@ -39,8 +46,10 @@ from lt3d.fusion.late_fusion import (
 from lt3d.fusion.match import camera_order
 from lt3d.fusion.mmf import mmf_sample
 from lt3d.fusion.params import FusionParams, resolve_params
+from lt3d.fusion.points import LIDAR_CHANNEL
 from lt3d.geometry.boxes import Boxes3D
 from lt3d.geometry.camera import CameraBatch
+from lt3d.geometry.se3 import poses_from_columns
 from lt3d.io.parquet import conform
 from lt3d.io.schemas import BOX_FIELDS
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
@@ -57,6 +66,7 @@ PROVENANCE = pa.schema(
         pa.field("sample_data_token", pa.string()),
         pa.field("camera_detection_index", pa.int32()),
         pa.field("iou", pa.float64()),
+        pa.field("center_dist_m", pa.float64()),
     ],
     metadata={"lt3d.table": "fusion_provenance", "lt3d.schema_version": "1"},
 )
@@ -67,7 +77,14 @@ the 2D class and score), ``unmatched_lidar`` (projected, matched nowhere: score 
 ``not_projected`` (in no camera) or ``passthrough`` (unchanged: ``lidar-only``, or ``mmf``).
 ``channel`` / ``sample_data_token`` / ``camera_detection_index`` name the matched 2D detection
 (for ``mmf``: the nearest same-class camera-3D detection, ``camera_detection_index`` only), null
-if none; ``iou`` is the match's IoU."""
+if none; ``iou`` is the match's IoU (image-plane matching), ``center_dist_m`` its BEV centre
+distance in metres (``center_3d`` matching, ``mmlf-3d``); each null where not applicable.
+``center_dist_m`` was added after ``iou`` (a nullable column: readers of the earlier columns are
+unaffected)."""
+
+#: The LiDAR points of each sample, LiDAR sensor frame: sample token -> (N, 3) array, or a
+#: callable taking a sample token (``center_3d`` matching, :func:`fuse`'s ``points``).
+PointSource = Mapping[str, Any] | Callable[[str], Any]
 
 _SENSOR_COLUMNS = (
     "sample_token",
@@ -211,6 +228,7 @@ class _Out:
         self.dets: pa.Table | None = None
         self.camera_index = np.full(n, -1, dtype=np.int64)
         self.iou = np.full(n, np.nan)
+        self.center_dist = np.full(n, np.nan)
 
 
 def _encode(column: pa.ChunkedArray | pa.Array) -> tuple[NDArrayStr, NDArrayI64]:
@@ -275,11 +293,17 @@ def _first_bad(
 
 
 def prepare_late(
-    lidar: pa.Table, camera_2d: pa.Table, sensors: pa.Table, params: FusionParams
+    lidar: pa.Table,
+    camera_2d: pa.Table,
+    sensors: pa.Table,
+    params: FusionParams,
+    points: PointSource | None = None,
+    det_centers: NDArrayF64 | None = None,
 ) -> LateData:
     """Validate and code the inputs of a late fusion and match the whole split at once.
 
-    The tables must conform to their schemas already. Errors: as :func:`fuse`.
+    The tables must conform to their schemas already. ``points`` and ``det_centers``: as
+    :func:`fuse` (``center_3d`` matching only). Errors: as :func:`fuse`.
     """
     n = lidar.num_rows
     s3 = _floats(lidar, "score")
@@ -306,7 +330,7 @@ def prepare_late(
         raise InputError(
             f"expected the sensors columns {missing}", file="sensors", field=missing[0]
         )
-    cams = sensors.filter(sensors.column("camera_intrinsic").is_valid())
+    cams = camera_rows(sensors)  # every camera record checked: record and field on error
     try:
         batch = CameraBatch.from_columns(cams) if cams.num_rows else None
     except ValueError as exc:
@@ -385,10 +409,29 @@ def prepare_late(
 
     rows = np.nonzero(gate3)[0]
     sub_batch = _subset_batch(batch, sel) if batch is not None and sel.size else None
-    m = match_split(
-        boxes.subset(rows), cls3[rows], sample[rows], sub_batch, cam_start, cam_count,
-        det_image[det_rows], xyxy2[det_rows], cls2[det_rows], params,
-    )
+    if params.match_mode == "center_3d":
+        if det_centers is not None:
+            dc = np.asarray(det_centers, dtype=np.float64)
+            if dc.shape != (camera_2d.num_rows, 3):
+                raise InputError(f"expected det_centers of shape ({camera_2d.num_rows}, 3), got "
+                                 f"{dc.shape}", file="camera_2d", field="det_centers")
+            dc = dc[keep2][det_rows]
+        else:
+            dc = None
+        names = np.asarray(tokens.to_numpy(zero_copy_only=False), dtype=np.str_)
+        box_xy, det_xy = _center_inputs(
+            boxes, sample, names, sensors, sub_batch, cs, det_s[det_rows], det_image[det_rows],
+            xyxy2[det_rows], points, dc, params,
+        )
+        m = match_split_center(
+            boxes.subset(rows), cls3[rows], sample[rows], box_xy[rows], sub_batch, cam_start,
+            cam_count, det_image[det_rows], det_xy, cls2[det_rows], params,
+        )
+    else:
+        m = match_split(
+            boxes.subset(rows), cls3[rows], sample[rows], sub_batch, cam_start, cam_count,
+            det_image[det_rows], xyxy2[det_rows], cls2[det_rows], params,
+        )
     projected = np.zeros(n, dtype=bool)
     projected[rows] = m.projected
     match = SplitMatch(projected, rows[m.row], m.cam, det_rows[m.det], m.iou, m.n_cams)
@@ -428,8 +471,110 @@ def _late(
     sensors: pa.Table,
     params: FusionParams,
     out: _Out,
+    points: PointSource | None = None,
+    det_centers: NDArrayF64 | None = None,
 ) -> None:
-    _fill_late(prepare_late(lidar, camera_2d, sensors, params), params, out)
+    _fill_late(prepare_late(lidar, camera_2d, sensors, params, points, det_centers), params,
+               out)
+
+
+def _sample_points(points: PointSource, token: str) -> NDArrayF64:
+    """One sample's (N, 3) points from a :data:`PointSource`, checked."""
+    try:
+        value = points(token) if callable(points) else points[token]
+    except KeyError:
+        raise InputError("expected the sample's LiDAR points, got none", file="points",
+                         record=token) from None
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] < 3:
+        raise InputError(f"expected points of shape (N, 3), got {a.shape}", file="points",
+                         record=token)
+    a = a[:, :3]
+    if not np.isfinite(a).all():
+        raise InputError("expected finite point coordinates, got NaN or inf", file="points",
+                         record=token)
+    return a
+
+
+def _center_inputs(
+    boxes: Boxes3D,
+    sample: NDArrayI64,
+    names: NDArrayStr,
+    sensors: pa.Table,
+    batch: CameraBatch | None,
+    image_sample: NDArrayI64,
+    det_sample: NDArrayI64,
+    det_image: NDArrayI64,
+    det_xyxy: NDArrayF64,
+    points: PointSource | None,
+    det_centers: NDArrayF64 | None,
+    params: FusionParams,
+) -> tuple[NDArrayF64, NDArrayF64]:
+    """BEV centres (ego frame of the LIDAR_TOP key frame) of the boxes and the 2D detections.
+
+    A detection's centre is ``det_centers`` (global frame) where given, else its inflated
+    centre (:mod:`lt3d.fusion.inflate`; NaN where not inflated). Every sample with a detection
+    needs its ``LIDAR_TOP`` sensors row (its poses) and, to inflate, its points.
+    """
+    ns = names.size
+    need = np.unique(det_sample)
+    lid = sensors.filter(pc.field("channel") == LIDAR_CHANNEL)
+    lid_s = np.asarray(pc.index_in(lid.column("sample_token").cast(pa.string()),
+                                   value_set=pa.array(names.tolist(), type=pa.string()))
+                       .fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64)
+    count = np.bincount(lid_s[lid_s >= 0], minlength=ns)
+    used = np.isin(lid_s, need)  # only the rows of samples with a detection are read
+    lid, lid_s = lid.filter(pa.array(used)), lid_s[used]
+    bad = need[count[need] != 1]
+    if bad.size:
+        b = _first_bad(names, np.isin(np.arange(ns), bad))
+        got = "none" if count[b] == 0 else f"{count[b]}"
+        raise InputError(f"expected one {LIDAR_CHANNEL} row for the sample (its key-frame poses"
+                         f"{'' if det_centers is not None else ' and points'}), got {got}",
+                         file="sensors", record=str(names[b]), field="channel")
+    try:
+        r_ge, t_ge = poses_from_columns(lid, "ego")  # global_SE3_ego(t_lidar)
+        r_el, t_el = poses_from_columns(lid, "sensor")  # ego_SE3_lidar
+    except ValueError as exc:
+        raise InputError(str(exc), file="sensors", field="channel") from None
+    # Per sample (identity where it has no LIDAR_TOP row: its boxes have no detection to meet).
+    R_ge = np.tile(np.eye(3), (ns, 1, 1))
+    T_ge = np.zeros((ns, 3))
+    R_el = np.tile(np.eye(3), (ns, 1, 1))
+    T_el = np.zeros((ns, 3))
+    R_ge[lid_s], T_ge[lid_s] = r_ge, t_ge
+    R_el[lid_s], T_el[lid_s] = r_el, t_el
+
+    def to_ego(xyz: NDArrayF64, smp: NDArrayI64) -> NDArrayF64:
+        r = R_ge[smp]
+        return np.asarray(np.einsum("nji,nj->ni", r, xyz - T_ge[smp]), dtype=np.float64)
+
+    box_xy = to_ego(boxes.center_m, sample)[:, :2]
+    if det_sample.size == 0 or batch is None:
+        return box_xy, np.zeros((0, 2))
+    if det_centers is not None:
+        return box_xy, to_ego(det_centers, det_sample)[:, :2]
+    if points is None:
+        raise InputError(f"method {params.name!r} ({params.match_mode} matching) needs the "
+                         "samples' LiDAR points", field="points")
+    clouds = [_sample_points(points, str(names[s])) for s in need.tolist()]
+    point_start = np.zeros(need.size + 1, dtype=np.int64)
+    point_start[1:] = np.cumsum([c.shape[0] for c in clouds])
+    pts = np.concatenate(clouds) if clouds else np.zeros((0, 3))
+    slot = np.zeros(ns, dtype=np.int64)
+    slot[need] = np.arange(need.size)
+    # global_SE3_lidar = global_SE3_ego(t_lidar) o ego_SE3_lidar, per image's sample.
+    R_gl = R_ge @ R_el
+    T_gl = np.einsum("nij,nj->ni", R_ge, T_el) + T_ge
+    rot, shift = camera_SE3_lidar(batch.cam_SE3_global_rotation, batch.cam_SE3_global_translation,
+                                  R_gl[image_sample], T_gl[image_sample])
+    inf = inflate_boxes(pts, point_start, slot[image_sample], rot, shift, batch.intrinsics,
+                        det_image, det_xyxy, near_m=params.near_m,
+                        statistic=params.depth_statistic, min_points=params.min_points)
+    r_cg = batch.cam_SE3_global_rotation[det_image]
+    t_cg = batch.cam_SE3_global_translation[det_image]
+    center_g = np.einsum("nji,nj->ni", r_cg, inf.center_cam - t_cg)
+    return box_xy, to_ego(center_g, det_sample)[:, :2]
 
 
 def _fill_late(data: LateData, params: FusionParams, out: _Out) -> None:
@@ -441,7 +586,10 @@ def _fill_late(data: LateData, params: FusionParams, out: _Out) -> None:
     out.class_code = np.where(data.keep, f.class_code, data.cls3)
     out.source[rows] = f.source[rows]
     out.det_row[rows] = f.det[rows]
-    out.iou[rows] = f.iou[rows]
+    if params.match_mode == "center_3d":
+        out.center_dist[rows] = f.iou[rows]
+    else:
+        out.iou[rows] = f.iou[rows]
     out.dets = data.c2d
     idx2 = np.asarray(data.c2d.column("detection_index").to_numpy(), dtype=np.int64)
     hit = rows[f.det[rows] >= 0]
@@ -490,6 +638,9 @@ def fuse(
     camera_3d: pa.Table | None = None,
     sensors: pa.Table | None = None,
     params: Mapping[str, Any] | None = None,
+    *,
+    points: PointSource | None = None,
+    det_centers: NDArrayF64 | None = None,
 ) -> FusionResult:
     """Fuse LiDAR detections with camera detections by a named method (``presets/*.toml``).
 
@@ -499,8 +650,15 @@ def fuse(
         lidar: LiDAR detections, ``detections_3d`` schema, global frame.
         camera_2d: 2D detections, ``detections_2d`` schema.
         camera_3d: camera 3D detections, ``detections_3d`` schema, global frame.
-        sensors: the ``sensors`` rows of the samples' cameras.
+        sensors: the ``sensors`` rows of the samples' cameras (and, for ``mmlf-3d``, their
+            ``LIDAR_TOP`` rows: the key-frame poses of the points and of the BEV frame).
         params: overrides of the preset's parameters (:func:`~lt3d.fusion.params.resolve_params`).
+        points: ``center_3d`` matching (``mmlf-3d``): each sample's key-frame LiDAR points,
+            LiDAR sensor frame (:data:`PointSource`), read only for samples with a 2D
+            detection; ignored by the other methods.
+        det_centers: ``center_3d`` matching: (M, 3) global-frame 3D centres of the
+            ``camera_2d`` rows, used instead of inflating them with ``points`` (e.g. the 2D
+            boxes of a camera 3D detector, :func:`lt3d.fusion.camera3d.camera_3d_as_2d`).
 
     Returns:
         The fused detections and their provenance (module docstring). The provenance table's
@@ -509,7 +667,8 @@ def fuse(
     Raises:
         UnknownName: an unknown method.
         InputError: a missing input, a table not matching its schema, a NaN score, logit or box
-            value, a 2D detection of a camera the sample has no sensors row for.
+            value, a 2D detection of a camera the sample has no sensors row for; for
+            ``mmlf-3d``, a sample with 2D detections but no ``LIDAR_TOP`` row or no points.
     """
     p = resolve_params(method, params)
     lidar = _conform(lidar, "detections_3d", "lidar")
@@ -526,7 +685,8 @@ def fuse(
             raise InputError(f"method {method!r} needs camera_2d detections", field="camera_2d")
         if sensors is None:
             raise InputError(f"method {method!r} needs the sensors table", field="sensors")
-        _late(lidar, _conform(camera_2d, "detections_2d", "camera_2d"), sensors, p, out)
+        _late(lidar, _conform(camera_2d, "detections_2d", "camera_2d"), sensors, p, out, points,
+              det_centers)
     return _assemble(lidar, out, p)
 
 
@@ -581,6 +741,7 @@ def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
     det = conform(det, "detections_3d", origin="fusion output")
     ci = out.camera_index[rows]
     iou = out.iou[rows]
+    dist = out.center_dist[rows]
     meta = {
         "lt3d.table": "fusion_provenance",
         "lt3d.schema_version": "1",
@@ -609,6 +770,7 @@ def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
             "sample_data_token": sdt,
             "camera_detection_index": pa.array(ci, type=pa.int32(), mask=ci < 0),
             "iou": pa.array(iou, type=pa.float64(), mask=np.isnan(iou)),
+            "center_dist_m": pa.array(dist, type=pa.float64(), mask=np.isnan(dist)),
         },
         schema=PROVENANCE.with_metadata(meta),
     )

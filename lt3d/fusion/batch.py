@@ -28,7 +28,7 @@ import numpy as np
 from numba import njit
 from scipy.optimize import linear_sum_assignment  # type: ignore[import-untyped,unused-ignore]
 
-from lt3d.fusion.match import TIE_EPS
+from lt3d.fusion.match import TIE_EPS, assign
 from lt3d.fusion.params import FusionParams
 from lt3d.geometry.boxes import Boxes3D
 from lt3d.geometry.camera import CameraBatch, candidate_pairs, project_box_pairs
@@ -230,6 +230,61 @@ def _runs(sorted_keys: NDArrayI64, n: int) -> NDArrayI64:
     return np.searchsorted(sorted_keys, np.arange(n + 1), side="left").astype(np.int64)
 
 
+def project_split(
+    boxes: Boxes3D,
+    box_sample: NDArrayI64,
+    batch: CameraBatch | None,
+    cam_start: NDArrayI64,
+    cam_count: NDArrayI64,
+    params: FusionParams,
+) -> tuple[NDArrayBool, NDArrayI64, NDArrayI64, NDArrayF64] | None:
+    """The projected (box, image) pairs of all samples (arguments: :func:`match_split`).
+
+    Returns:
+        ``None`` if no box projects, else ``projected`` (N,) and, sorted by image then box,
+        the pairs' box ``pb``, image ``pi`` and 2D box ``pxy`` (P, 4).
+    """
+    n = len(boxes)
+    n_img = 0 if batch is None else len(batch)
+    projected = np.zeros(n, dtype=bool)
+    if batch is None or n == 0 or n_img == 0:
+        return None
+    depth_rule = params.projection_rule
+    pair_box: list[NDArrayI64] = []
+    pair_img: list[NDArrayI64] = []
+    pair_xyxy: list[NDArrayF64] = []
+    for s in range(0, n, _BOX_CHUNK):
+        sl = slice(s, min(n, s + _BOX_CHUNK))
+        sub = Boxes3D(boxes.center_m[sl], boxes.size_lwh_m[sl], boxes.quat_wxyz[sl])
+        radius = 0.5 * np.sqrt(np.sum(sub.size_lwh_m**2, axis=1))
+        smp = box_sample[sl]
+        cb, ci = candidate_pairs(
+            batch, sub.center_m, radius, cam_start[smp], cam_count[smp], rule=depth_rule,
+            near_m=params.near_m, min_depth_m=params.min_depth_m,
+        )
+        if cb.size == 0:
+            continue
+        corners = sub.corners()
+        for t in range(0, cb.size, PROJECT_CHUNK):
+            b, c = cb[t : t + PROJECT_CHUNK], ci[t : t + PROJECT_CHUNK]
+            proj = project_box_pairs(
+                batch, corners, b, c, rule=params.projection_rule, near_m=params.near_m,
+                min_depth_m=params.min_depth_m, truncate=params.truncate, hull=params.hull,
+            )
+            ok = proj.valid
+            pair_box.append(b[ok] + s)
+            pair_img.append(c[ok])
+            pair_xyxy.append(proj.xyxy[ok])
+    if not pair_box:
+        return None
+    pb = np.concatenate(pair_box)
+    pi = np.concatenate(pair_img)
+    pxy = np.concatenate(pair_xyxy)
+    projected[pb] = True
+    o = np.lexsort((pb, pi))
+    return projected, pb[o], pi[o], np.ascontiguousarray(pxy[o])
+
+
 def match_split(
     boxes: Boxes3D,
     box_class: NDArrayI64,
@@ -263,45 +318,12 @@ def match_split(
     n = len(boxes)
     n_img = 0 if batch is None else len(batch)
     ncam = int(cam_count.max()) if cam_count.size else 0
-    projected = np.zeros(n, dtype=bool)
     empty_i = np.zeros(0, dtype=np.int64)
-    if batch is None or n == 0 or n_img == 0:
-        return SplitMatch(projected, empty_i, empty_i, empty_i, np.zeros(0), ncam)
-    depth_rule = params.projection_rule
-    pair_box: list[NDArrayI64] = []
-    pair_img: list[NDArrayI64] = []
-    pair_xyxy: list[NDArrayF64] = []
-    for s in range(0, n, _BOX_CHUNK):
-        sl = slice(s, min(n, s + _BOX_CHUNK))
-        sub = Boxes3D(boxes.center_m[sl], boxes.size_lwh_m[sl], boxes.quat_wxyz[sl])
-        radius = 0.5 * np.sqrt(np.sum(sub.size_lwh_m**2, axis=1))
-        smp = box_sample[sl]
-        cb, ci = candidate_pairs(
-            batch, sub.center_m, radius, cam_start[smp], cam_count[smp], rule=depth_rule,
-            near_m=params.near_m, min_depth_m=params.min_depth_m,
-        )
-        if cb.size == 0:
-            continue
-        corners = sub.corners()
-        for t in range(0, cb.size, PROJECT_CHUNK):
-            b, c = cb[t : t + PROJECT_CHUNK], ci[t : t + PROJECT_CHUNK]
-            proj = project_box_pairs(
-                batch, corners, b, c, rule=params.projection_rule, near_m=params.near_m,
-                min_depth_m=params.min_depth_m, truncate=params.truncate, hull=params.hull,
-            )
-            ok = proj.valid
-            pair_box.append(b[ok] + s)
-            pair_img.append(c[ok])
-            pair_xyxy.append(proj.xyxy[ok])
-    if not pair_box:
-        return SplitMatch(projected, empty_i, empty_i, empty_i, np.zeros(0), ncam)
-    pb = np.concatenate(pair_box)
-    pi = np.concatenate(pair_img)
-    pxy = np.concatenate(pair_xyxy)
-    projected[pb] = True
+    proj = project_split(boxes, box_sample, batch, cam_start, cam_count, params)
+    if proj is None:
+        return SplitMatch(np.zeros(n, dtype=bool), empty_i, empty_i, empty_i, np.zeros(0), ncam)
+    projected, pb, pi, pxy = proj
     # Per image: projected boxes by LiDAR row (the per-sample order), detections in given order.
-    o = np.lexsort((pb, pi))
-    pb, pi, pxy = pb[o], pi[o], np.ascontiguousarray(pxy[o])
     od = np.argsort(det_image, kind="stable")
     d_img = det_image[od]
     dxy = np.ascontiguousarray(np.asarray(det_xyxy, dtype=np.float64).reshape(-1, 4)[od])
@@ -361,3 +383,130 @@ def match_split(
     o = np.lexsort((cam, row))
     return SplitMatch(projected, row[o], cam[o], np.concatenate(dets)[o],
                       np.concatenate(ious)[o], ncam)
+
+
+@njit(cache=True, nogil=True)
+def _center_pairs(
+    p_start: NDArrayI64,
+    d_start: NDArrayI64,
+    pxy: NDArrayF64,
+    dxy: NDArrayF64,
+    pcls: NDArrayI64,
+    dcls: NDArrayI64,
+    class_aware: bool,
+    thr: float,
+    count_only: bool,
+    out_p: NDArrayI64,
+    out_d: NDArrayI64,
+    out_dist: NDArrayF64,
+) -> int:
+    """Per image, the (projected box, detection) pairs with a BEV centre distance ``< thr``."""
+    m = 0
+    for g in range(p_start.shape[0] - 1):
+        for i in range(p_start[g], p_start[g + 1]):
+            for j in range(d_start[g], d_start[g + 1]):
+                if class_aware and pcls[i] != dcls[j]:
+                    continue
+                dx = pxy[i, 0] - dxy[j, 0]
+                dy = pxy[i, 1] - dxy[j, 1]
+                d = np.sqrt(dx * dx + dy * dy)
+                if d < thr:  # False for a NaN (not inflated) centre
+                    if not count_only:
+                        out_p[m] = i
+                        out_d[m] = j
+                        out_dist[m] = d
+                    m += 1
+    return m
+
+
+def match_split_center(
+    boxes: Boxes3D,
+    box_class: NDArrayI64,
+    box_sample: NDArrayI64,
+    box_xy: NDArrayF64,
+    batch: CameraBatch | None,
+    cam_start: NDArrayI64,
+    cam_count: NDArrayI64,
+    det_image: NDArrayI64,
+    det_xy: NDArrayF64,
+    det_class: NDArrayI64,
+    params: FusionParams,
+) -> SplitMatch:
+    """Match the boxes of all samples to 3D detection centres by BEV distance, per image.
+
+    The ``center_3d`` rule (``mmlf-3d``): a box is a candidate in the images it projects into
+    (as :func:`match_split`, so ``projected`` is the same); in each image, a box and a
+    detection of the image can match when their centres lie at a BEV distance strictly below
+    ``center_dist_m`` (and, if class-aware, their classes agree); the matching is one-to-one,
+    maximising the summed ``center_dist_m - distance`` (:func:`lt3d.fusion.match.assign`, with
+    its tie-break toward lower LiDAR rows). Where the allowed pairs of an image are disjoint
+    they are its matching.
+
+    Args:
+        boxes: the N LiDAR boxes (global frame).
+        box_class: (N,) their class codes.
+        box_sample: (N,) their sample.
+        box_xy: (N, 2) their centres in the BEV frame the distance is measured in.
+        batch: the cameras (as :func:`match_split`).
+        cam_start: (S,) first camera of each sample in ``batch``.
+        cam_count: (S,) number of cameras of each sample.
+        det_image: (M,) image of each detection.
+        det_xy: (M, 2) the detections' centres in the same frame, NaN where unknown.
+        det_class: (M,) their class codes.
+        params: the fusion parameters.
+
+    Returns:
+        The matches; ``iou`` holds each pair's centre distance (metres).
+    """
+    n = len(boxes)
+    n_img = 0 if batch is None else len(batch)
+    ncam = int(cam_count.max()) if cam_count.size else 0
+    empty_i = np.zeros(0, dtype=np.int64)
+    proj = project_split(boxes, box_sample, batch, cam_start, cam_count, params)
+    if proj is None:
+        return SplitMatch(np.zeros(n, dtype=bool), empty_i, empty_i, empty_i, np.zeros(0), ncam)
+    projected, pb, pi, _ = proj
+    od = np.argsort(det_image, kind="stable")
+    dxy = np.ascontiguousarray(np.asarray(det_xy, dtype=np.float64).reshape(-1, 2)[od])
+    p_start = _runs(pi, n_img)
+    d_start = _runs(det_image[od], n_img)
+    pxy = np.ascontiguousarray(np.asarray(box_xy, dtype=np.float64).reshape(-1, 2)[pb])
+    pcls = np.ascontiguousarray(box_class[pb], dtype=np.int64)
+    dcls = np.ascontiguousarray(np.asarray(det_class, dtype=np.int64)[od])
+    thr = float(params.center_dist_m)
+    aware = bool(params.class_aware_matching)
+    args = (p_start, d_start, pxy, dxy, pcls, dcls, aware, thr)
+    k = _center_pairs(*args, True, empty_i, empty_i, np.zeros(0))
+    out_p = np.empty(k, dtype=np.int64)
+    out_d = np.empty(k, dtype=np.int64)
+    out_dist = np.empty(k)
+    _center_pairs(*args, False, out_p, out_d, out_dist)
+    img = pi[out_p]
+    # Images whose allowed pairs share a box or a detection need the assignment.
+    shared = (np.bincount(out_p, minlength=pb.size)[out_p] > 1) | (
+        np.bincount(out_d, minlength=dxy.shape[0])[out_d] > 1)
+    hard = np.zeros(n_img, dtype=bool)
+    hard[img[shared]] = True
+    easy = ~hard[img]
+    rows, dets, dist = [out_p[easy]], [out_d[easy]], [out_dist[easy]]
+    sel = np.nonzero(~easy)[0]
+    for g_sel in np.split(sel, np.nonzero(np.diff(img[sel]))[0] + 1) if sel.size else []:
+        g = int(img[g_sel[0]])
+        p_loc = out_p[g_sel] - p_start[g]
+        d_loc = out_d[g_sel] - d_start[g]
+        w = np.zeros((int(p_start[g + 1] - p_start[g]), int(d_start[g + 1] - d_start[g])))
+        ok = np.zeros(w.shape, dtype=bool)
+        w[p_loc, d_loc] = thr - out_dist[g_sel]
+        ok[p_loc, d_loc] = True
+        r, c = assign(w, ok)
+        rows.append(p_start[g] + r)
+        dets.append(d_start[g] + c)
+        dmat = np.zeros(w.shape)
+        dmat[p_loc, d_loc] = out_dist[g_sel]
+        dist.append(dmat[r, c])
+    pr = np.concatenate(rows)
+    row = pb[pr]
+    cam = pi[pr] - cam_start[box_sample[row]]
+    det = od[np.concatenate(dets)]
+    o = np.lexsort((cam, row))
+    return SplitMatch(projected, row[o], cam[o], det[o], np.concatenate(dist)[o], ncam)

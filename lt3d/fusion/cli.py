@@ -90,16 +90,23 @@ def ablate(
     store: StoreOpt = None,
     out: Annotated[Path | None, typer.Option(help="Write the rows as JSON here.")] = None,
 ) -> None:
-    """The ablation of each fusion step: LiDAR, MMF, MMLF, calibration, probabilistic fusion."""
+    """The ablation of each fusion step, then the camera detector x matching grid.
+
+    First table: LiDAR, MMF, MMLF, calibration, probabilistic fusion. Second: 2D or 3D camera
+    detector, matched on the image plane or in 3D.
+    """
     from lt3d.fusion.ablate import ablate as run_ablate
-    from lt3d.fusion.ablate import format_table
+    from lt3d.fusion.ablate import format_grid, format_table, matching_grid
 
     try:
         rows = run_ablate(dataset, split, lidar, camera_2d, camera_3d, store,
                           train_split=train_split, grid=_grid(grid))
+        cells = matching_grid(dataset, split, lidar, camera_2d, camera_3d, store)
     except (LT3DError, ValueError) as exc:
         raise _fail(exc) from None
     console.print(format_table(rows), soft_wrap=True, highlight=False)
+    console.print("")
+    console.print(format_grid(cells), soft_wrap=True, highlight=False)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps([r.as_dict() for r in rows], indent=2) + "\n")

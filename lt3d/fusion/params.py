@@ -29,6 +29,8 @@ Calibration = Literal["temperature", "linear"]
 Disagreement = Literal["relabel_calibrated", "relabel_raw"]
 NotProjected = Literal["keep", "unmatched"]
 Distance = Literal["bev", "3d"]
+MatchMode = Literal["image_iou", "center_3d"]
+DepthStatistic = Literal["median", "mean"]
 
 _CHOICES: dict[str, tuple[str, ...]] = {
     "method": ("late", "mmf", "identity"),
@@ -40,9 +42,15 @@ _CHOICES: dict[str, tuple[str, ...]] = {
     "disagreement": ("relabel_calibrated", "relabel_raw"),
     "not_projected": ("keep", "unmatched"),
     "mmf_distance": ("bev", "3d"),
+    "match_mode": ("image_iou", "center_3d"),
+    "depth_statistic": ("median", "mean"),
 }
 _PER_CLASS = ("tau_2d", "tau_3d", "prior", "factor")
 _META = ("name", "version", "description", "provenance")
+#: Parameters of the ``center_3d`` matching (``mmlf-3d``); left out of :meth:`FusionParams.as_dict`
+#: (so of the config hash) while ``match_mode`` is ``image_iou`` and they are at their defaults,
+#: which keeps the hashes (and cache keys) of the image-plane presets as they were.
+_CENTER_3D = ("match_mode", "center_dist_m", "depth_statistic", "min_points")
 
 
 @dataclass(frozen=True)
@@ -62,7 +70,8 @@ class FusionParams:
         camera_score_gate: the same for 2D detections (failing ones are ignored).
         camera_score_threshold: the 2D gate's threshold.
         projection_rule: ``clip`` or ``reference`` (:mod:`lt3d.geometry.camera`).
-        near_m: near plane of the ``clip`` rule.
+        near_m: near plane of the ``clip`` rule; for ``center_3d``, also the minimum depth of
+            the LiDAR points that inflate a 2D box.
         min_depth_m: minimum corner depth of the ``reference`` rule.
         truncate: truncate projected pixel coordinates toward zero.
         hull: cut the projected points' convex hull to the image.
@@ -88,6 +97,15 @@ class FusionParams:
             distance ``< mmf_radius_m``.
         mmf_distance: ``bev`` (xy) or ``3d`` (xyz) centre distance.
         mmf_classes: the classes MMF filters; others pass through.
+        match_mode: ``image_iou`` (projected LiDAR boxes matched to 2D boxes by IoU) or
+            ``center_3d`` (2D boxes inflated to 3D with the LiDAR points in their frustum,
+            matched by centre distance; ``presets/mmlf-3d.toml``).
+        center_dist_m: ``center_3d``: a pair can match only if the BEV (xy, ego frame of the
+            LiDAR key frame) distance of the centres is strictly below this.
+        depth_statistic: ``center_3d``: the depth of an inflated 2D box, ``median`` or ``mean``
+            of the depths of the LiDAR points projecting inside it (depth ``> near_m``).
+        min_points: ``center_3d``: a 2D box with fewer LiDAR points inside is not inflated (and
+            so matches nothing).
     """
 
     name: str = "custom"
@@ -122,6 +140,15 @@ class FusionParams:
     mmf_radius_m: float = 8.0
     mmf_distance: Distance = "bev"
     mmf_classes: tuple[str, ...] = ()
+    match_mode: MatchMode = "image_iou"
+    center_dist_m: float = 2.0
+    depth_statistic: DepthStatistic = "median"
+    min_points: int = 3
+
+    @property
+    def needs_points(self) -> bool:
+        """Whether the method reads the LiDAR point clouds (``center_3d`` matching)."""
+        return self.method == "late" and self.match_mode == "center_3d"
 
     def as_dict(self) -> dict[str, Any]:
         """All parameters, JSON-friendly (per-class tables sorted by class)."""
@@ -133,6 +160,11 @@ class FusionParams:
                 out[k] = {c: v[c] for c in sorted(v)}
             else:
                 out[k] = v
+        if self.match_mode == "image_iou" and all(
+            out[k] == _DEFAULTS[k] for k in _CENTER_3D
+        ):
+            for k in _CENTER_3D:
+                del out[k]
         return out
 
     def config_hash(self) -> str:
@@ -151,6 +183,9 @@ class FusionParams:
             "factor": self.default_factor,
         }[table]
         return float(values.get(cls, default))
+
+
+_DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(FusionParams)}
 
 
 def _bad(key: str, message: str, origin: str) -> InputError:
@@ -230,6 +265,10 @@ def _check(p: FusionParams, origin: str) -> None:
         raise _bad("mmf_radius_m", f"expected > 0, got {p.mmf_radius_m}", origin)
     if not p.near_m > 0:
         raise _bad("near_m", f"expected > 0, got {p.near_m}", origin)
+    if not p.center_dist_m > 0:
+        raise _bad("center_dist_m", f"expected > 0, got {p.center_dist_m}", origin)
+    if not p.min_points >= 1:
+        raise _bad("min_points", f"expected >= 1, got {p.min_points}", origin)
     if not p.min_depth_m >= 0:
         raise _bad("min_depth_m", f"expected >= 0, got {p.min_depth_m}", origin)
 

@@ -12,6 +12,7 @@ from lt3d.detections.cache import CacheEntry, ComputeScene, DetectionCache, Dete
 from lt3d.errors import InputError
 from lt3d.fusion.api import fuse
 from lt3d.fusion.params import resolve_params
+from lt3d.fusion.points import LIDAR_CHANNEL, load_points
 from lt3d.io.store import Dataset, Store
 
 
@@ -85,7 +86,11 @@ def fuse_job(
     lidar = cache.open(lidar_entry.key)
     camera = cache.open(cam_entry.key) if cam_entry else None
     sensors = ds.read("sensors")
-    sensors = sensors.filter(pc.field("modality") == "camera")
+    needs_points = resolved.needs_points
+    is_camera = pc.field("modality") == "camera"
+    # mmlf-3d (center_3d matching) also needs the LIDAR_TOP rows: poses and point files.
+    sensors = sensors.filter(is_camera | (pc.field("channel") == LIDAR_CHANNEL)
+                             if needs_points else is_camera)
     spec = DetectorSpec(
         name=f"fused-{method}",
         version=str(resolved.version),
@@ -107,7 +112,12 @@ def fuse_job(
         sens = sensors.filter(pc.field("sample_token").isin(samples))
         cam2d = cam if cam_entry is not None and cam_entry.table == "detections_2d" else None
         cam3d = cam if cam_entry is not None and cam_entry.table == "detections_3d" else None
-        result = fuse(method, lid, cam2d, cam3d, sens, params)
+        points = None
+        if needs_points and cam2d is not None:
+            with_dets = set(cam2d.column("sample_token").unique().to_pylist())
+            tokens = sorted(str(t) for t in samples.to_pylist() if t in with_dets)
+            points = load_points(ds.dataroot, sens, tokens)
+        result = fuse(method, lid, cam2d, cam3d, sens, params, points=points)
         return result.detections
 
     notes = {"method": method, "lidar": lidar_entry.key,

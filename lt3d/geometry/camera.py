@@ -769,3 +769,28 @@ def project_boxes_to_cameras(
         hull=hull,
     )
     return Projection2D(proj.xyxy.reshape(n, ncam, 4), proj.valid.reshape(n, ncam))
+
+
+def backproject_pixels(
+    uv: npt.ArrayLike, depth_m: npt.ArrayLike, intrinsics: npt.ArrayLike
+) -> NDArrayF64:
+    """Camera-frame points of pixels at given depths (the inverse of the pinhole projection).
+
+    Args:
+        uv: (N, 2) pixels.
+        depth_m: (N,) depth (camera z) of each.
+        intrinsics: (N, 3, 3) or (3, 3) K of each pixel's camera.
+
+    Returns:
+        (N, 3) points ``depth * K^-1 [u, v, 1]`` (z is the depth; NaN depths give NaN points).
+    """
+    p = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    z = np.asarray(depth_m, dtype=np.float64).reshape(-1)
+    k = _intrinsics_array(intrinsics, "intrinsics")
+    k = np.broadcast_to(k, (p.shape[0], 3, 3)) if k.ndim == 2 else k.reshape(-1, 3, 3)
+    if z.shape[0] != p.shape[0] or k.shape[0] != p.shape[0]:
+        raise ValueError(f"uv/depth_m/intrinsics: expected {p.shape[0]} rows each")
+    fx, fy, cx, cy, s = k[:, 0, 0], k[:, 1, 1], k[:, 0, 2], k[:, 1, 2], k[:, 0, 1]
+    y = (p[:, 1] - cy) / fy
+    x = (p[:, 0] - cx - s * y) / fx
+    return np.column_stack([x * z, y * z, z])

@@ -11,8 +11,16 @@ import typer
 from typer.testing import CliRunner
 
 from lt3d.detectors.run import run_detector
+from lt3d.errors import InputError
 from lt3d.fusion import cli as fusion_cli
-from lt3d.fusion.ablate import ROW_NAMES, ablate, format_table
+from lt3d.fusion.ablate import (
+    GRID_CELLS,
+    ROW_NAMES,
+    ablate,
+    format_grid,
+    format_table,
+    matching_grid,
+)
 from lt3d.fusion.calibrate import calibrate
 from lt3d.fusion.run import run_fuse
 from lt3d.io.ingest.nuscenes import ingest_nuscenes
@@ -76,9 +84,30 @@ def test_cli_ablate(world: dict[str, str], tmp_path: Path) -> None:
                                   "--grid", str(grid), "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "LiDAR only" in r.output and "+ probabilistic fusion" in r.output
+    assert r.output.index("+ probabilistic fusion") < r.output.index("3D centre distance")
     rows = json.loads(out.read_text())
     assert [row["name"] for row in rows] == list(ROW_NAMES)
     r = CliRunner().invoke(root, ["ablate", "--dataset", "synth", "--split", SPLIT, "--lidar",
                                   world["lidar"], "--camera-2d", world["camera-2d"],
                                   "--camera-3d", world["camera-2d"], "--store", world["store"]])
     assert r.exit_code == 2
+
+
+def test_matching_grid(world: dict[str, str]) -> None:
+    store = world["store"]
+    rows = matching_grid("synth", SPLIT, world["lidar"], world["camera-2d"], world["camera-3d"],
+                         store)
+    assert [(r.detector, r.matching, r.method) for r in rows] == list(GRID_CELLS)
+    for r in rows:
+        assert all(math.isfinite(x) and 0 <= x <= 1 for x in r.numbers()), r
+    # The 2D-detector cells are what the stage-by-stage pipeline gives.
+    for cell, method in ((rows[0], "mmlf"), (rows[1], "mmlf-3d")):
+        e = run_fuse(method, "synth", SPLIT, world["lidar"], world["camera-2d"], store)
+        g = run_evaluate(e.key, "synth", SPLIT, "lt3d", None, store).summary["groups"]
+        assert cell.all == pytest.approx(g["All"]["LCA0"], abs=1e-12)
+        assert cell.few == pytest.approx(g["Few"]["LCA0"], abs=1e-12)
+    table = format_grid(rows)
+    assert table.count("\n") == len(rows) + 1 and "3D centre distance" in table
+    with pytest.raises(InputError, match="camera 3D"):
+        matching_grid("synth", SPLIT, world["lidar"], world["camera-2d"], world["camera-2d"],
+                      store)
