@@ -46,20 +46,49 @@ class EvalBoxes:
         return int(self.sample.shape[0])
 
     def subset(self, mask: NDArrayBool | NDArrayI64) -> EvalBoxes:
-        """The boxes selected by a boolean mask or an index array."""
+        """The boxes selected by a boolean mask or an index array (new arrays)."""
+        from lt3d.metrics.kernels import gather_boxes, take_rows
+
+        sel = np.asarray(mask)
+        n = len(self)
+        if sel.dtype == np.bool_:
+            if sel.shape != (n,):
+                raise IndexError(f"boolean mask of shape {sel.shape} for {n} boxes")
+            idx = np.flatnonzero(sel)
+        else:
+            idx = sel.astype(np.int64, copy=False).reshape(-1)
+            if idx.size and (int(idx.min()) < -n or int(idx.max()) >= n):
+                raise IndexError(f"box index out of range for {n} boxes")
+            if idx.size and int(idx.min()) < 0:
+                idx = np.where(idx < 0, idx + n, idx)
+        m = idx.shape[0]
+        ints = [np.empty(m, dtype=np.int64) for _ in range(6)]
+        out = EvalBoxes(
+            sample=ints[0], order=ints[1], index_in_sample=ints[2], cls=ints[3], attr=ints[4],
+            num_pts=ints[5], score=np.empty(m), ego_dist=np.empty(m), xyz=np.empty((m, 3)),
+            wlh=np.empty((m, 3)), quat=np.empty((m, 4)), vel=np.empty((m, 2)),
+        )
+        src = (self.sample, self.order, self.index_in_sample, self.cls, self.attr, self.num_pts)
+        if all(a.dtype == np.int64 for a in src) and self.quat.shape[1:] == (4,):
+            gather_boxes(
+                idx, src[0], src[1], src[2], src[3], src[4], src[5], self.score, self.ego_dist,
+                self.xyz, self.wlh, self.quat, self.vel, ints[0], ints[1], ints[2], ints[3],
+                ints[4], ints[5], out.score, out.ego_dist, out.xyz, out.wlh, out.quat, out.vel,
+            )
+            return out
         return EvalBoxes(
-            sample=self.sample[mask],
-            order=self.order[mask],
-            index_in_sample=self.index_in_sample[mask],
-            cls=self.cls[mask],
-            score=self.score[mask],
-            xyz=self.xyz[mask],
-            wlh=self.wlh[mask],
-            quat=self.quat[mask],
-            vel=self.vel[mask],
-            attr=self.attr[mask],
-            num_pts=self.num_pts[mask],
-            ego_dist=self.ego_dist[mask],
+            sample=take_rows(self.sample, idx),
+            order=take_rows(self.order, idx),
+            index_in_sample=take_rows(self.index_in_sample, idx),
+            cls=take_rows(self.cls, idx),
+            score=take_rows(self.score, idx),
+            xyz=take_rows(self.xyz, idx),
+            wlh=take_rows(self.wlh, idx),
+            quat=take_rows(self.quat, idx),
+            vel=take_rows(self.vel, idx),
+            attr=take_rows(self.attr, idx),
+            num_pts=take_rows(self.num_pts, idx),
+            ego_dist=take_rows(self.ego_dist, idx),
         )
 
 

@@ -8,7 +8,7 @@ spec metrics.md sections 1 and 3).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -18,7 +18,16 @@ from lt3d.metrics.arith import norm2_array
 from lt3d.metrics.boxes import EvalBoxes, points_in_boxes, yaw_of
 from lt3d.metrics.curves import MetricData, calc_ap, calc_tp, metric_data
 from lt3d.metrics.inputs import SplitGT
-from lt3d.metrics.matching import IGNORED, TP, greedy_match, processing_order
+from lt3d.metrics.kernels import rows_by_class
+from lt3d.metrics.matching import (
+    DISTANT,
+    FINE,
+    IGNORED,
+    SIBLING,
+    TP,
+    match_class,
+    processing_order,
+)
 from lt3d.metrics.presets import EvalPreset
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
@@ -99,83 +108,134 @@ class ClassThresholdResult:
     match: npt.NDArray[np.int32]  # GT row (TP) or the GT that made it ignored, else -1
 
 
-@dataclass
 class EvalResult:
-    """Everything an evaluation computed."""
+    """Everything an evaluation computed.
 
-    preset: EvalPreset
-    pred: EvalBoxes  # the predictions kept by the filters
-    gt: EvalBoxes  # the GT kept by the filters
-    pred_keep: NDArrayBool
-    gt_keep: NDArrayBool
-    results: dict[tuple[str, float, int], ClassThresholdResult]
-    summary: dict[str, Any] = field(default_factory=dict)
+    Attributes:
+        preset: the preset.
+        pred: the predictions kept by the filters (built on first use from the unfiltered
+            boxes, which are then released).
+        gt: the GT kept by the filters.
+        pred_keep: (N,) which of the submitted predictions the filters kept.
+        gt_keep: (G,) which of the split's GT the filters kept.
+        results: the matching and curves of each (class, threshold, LCA level).
+        summary: the metrics_summary document.
+    """
+
+    def __init__(
+        self,
+        preset: EvalPreset,
+        pred_all: EvalBoxes,
+        gt: EvalBoxes,
+        pred_keep: NDArrayBool,
+        gt_keep: NDArrayBool,
+        results: dict[tuple[str, float, int], ClassThresholdResult],
+        summary: dict[str, Any] | None = None,
+    ) -> None:
+        self.preset = preset
+        self._pred_all: EvalBoxes | None = pred_all
+        self._pred: EvalBoxes | None = None
+        self.gt = gt
+        self.pred_keep = pred_keep
+        self.gt_keep = gt_keep
+        self.results = results
+        self.summary: dict[str, Any] = summary if summary is not None else {}
+
+    @property
+    def pred(self) -> EvalBoxes:
+        """The predictions kept by the filters."""
+        if self._pred is None:
+            assert self._pred_all is not None
+            self._pred = self._pred_all.subset(self.pred_keep)
+            self._pred_all = None
+        return self._pred
 
 
 def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> EvalResult:
-    """Evaluate predictions against the split's GT under a preset."""
+    """Evaluate predictions against the split's GT under a preset.
+
+    Per class, the filtered predictions are taken in the devkit's processing order and matched
+    at every threshold and LCA level in one pass (:func:`~lt3d.metrics.matching.match_class`);
+    the filtered prediction table itself is only built if :attr:`EvalResult.pred` is used.
+    """
     t0 = time.perf_counter()
     pred_keep = filter_boxes(pred_all, split.racks, preset)
     gt_keep = filter_boxes(split.gt, split.racks, preset)
-    pred = pred_all.subset(pred_keep)
-    del pred_all  # the caller may hand over its only reference: free the unfiltered boxes
     gt = split.gt.subset(gt_keep)
     n_samples = len(split.sample_tokens)
-    gt_start = np.searchsorted(gt.sample, np.arange(n_samples), side="left").astype(np.int64)
-    gt_end = np.searchsorted(gt.sample, np.arange(n_samples), side="right").astype(np.int64)
-    gt_xy = gt.xyz[:, :2]
     tax = preset.tax
     names = preset.class_names
+    levels = tuple(preset.lca_levels)
+    hierarchy = levels != (0,)
     parents = [str(tax.parent(c)) for c in names]
     parent_code = np.array([sorted(set(parents)).index(p) for p in parents])
-    gt_parent = parent_code[gt.cls] if len(gt) else np.zeros(0, dtype=np.int64)
+    gt_cls = gt.cls
+    gt_parent = parent_code[gt_cls] if len(gt) else np.zeros(0, dtype=np.int64)
+    gt_xy = np.ascontiguousarray(gt.xyz[:, :2])
+    gt_start = np.searchsorted(gt.sample, np.arange(n_samples), side="left").astype(np.int64)
+    gt_end = np.searchsorted(gt.sample, np.arange(n_samples), side="right").astype(np.int64)
+    # Filtered predictions by class (ascending row), and their rows among the filtered ones.
+    by_class, by_class_rank, offsets = rows_by_class(pred_all.cls, pred_keep, len(names))
     results: dict[tuple[str, float, int], ClassThresholdResult] = {}
     for c_idx, c in enumerate(names):
-        rows = np.nonzero(pred.cls == c_idx)[0]
-        rows = rows[processing_order(pred.score[rows])]
-        rows_sample = pred.sample[rows]
-        rows_xy = pred.xyz[rows, :2]
-        rows_score = pred.score[rows]
-        fine = gt.cls == c_idx
-        npos = int(fine.sum())
+        lo, hi = offsets[c_idx], offsets[c_idx + 1]
+        rows = by_class[lo:hi]
+        rows_score = pred_all.score[rows]
+        proc = processing_order(rows_score)
+        rows = rows[proc]
+        rows_score = rows_score[proc]
+        out_rows = by_class_rank[lo:hi][proc]  # rows among the filtered predictions
+        fine = gt_cls == c_idx
+        npos = int(np.count_nonzero(fine))
         period = tax.info[c].yaw_period_rad
-        for lca in preset.lca_levels:
-            if lca == 0:
-                lca_mask = None
-            elif lca == 1:
-                lca_mask = (gt_parent == parent_code[c_idx]) & ~fine
-            else:
-                lca_mask = ~fine
-            for d in preset.dist_ths:
-                status, match, dist = greedy_match(
-                    rows_sample,
-                    rows_xy,
-                    gt_xy,
-                    fine,
-                    lca_mask,
-                    gt_start,
-                    gt_end,
-                    d,
-                )
+        if hierarchy:
+            role = np.where(fine, FINE, np.where(gt_parent == parent_code[c_idx], SIBLING, DISTANT))
+            g_rows = np.arange(len(gt), dtype=np.int64)
+            c_xy, c_start, c_end = gt_xy, gt_start, gt_end
+        else:  # only this class's GT take part: match against them alone
+            g_rows = np.flatnonzero(fine)
+            c_xy = gt_xy[g_rows]
+            g_sample = gt.sample[g_rows]
+            c_start = np.searchsorted(g_sample, np.arange(n_samples), side="left")
+            c_end = np.searchsorted(g_sample, np.arange(n_samples), side="right")
+            role = np.full(len(g_rows), FINE)
+        status_all, match_all, dist_all = match_class(
+            pred_all.sample[rows],
+            pred_all.xyz[rows, :2],
+            c_xy,
+            role.astype(np.int8),
+            c_start,
+            c_end,
+            preset.dist_ths,
+            levels,
+        )
+        # The TPs (and so their errors) are the same at every LCA level.
+        tp_cache: dict[int, tuple[dict[str, NDArrayF64], NDArrayF64]] = {}
+        for li, lca in enumerate(levels):
+            for k, d in enumerate(preset.dist_ths):
+                status = status_all[li, k]
+                match = match_all[li, k]
+                if not hierarchy and len(g_rows):
+                    match = np.where(match >= 0, g_rows[np.maximum(match, 0)], -1)
                 is_tp = status == TP
                 if npos == 0 or not is_tp.any():
                     md = MetricData.no_predictions()
                 else:
+                    if k not in tp_cache:
+                        tp_p = rows[is_tp]
+                        tp_cache[k] = (
+                            tp_errors(pred_all, gt, tp_p, match[is_tp], dist_all[k][is_tp],
+                                      period),
+                            pred_all.score[tp_p],
+                        )
+                    errs, tp_conf = tp_cache[k]
                     keep = status != IGNORED
-                    tp_p = rows[is_tp]
-                    errs = tp_errors(pred, gt, tp_p, match[is_tp], dist[is_tp], period)
-                    md = metric_data(
-                        is_tp[keep].astype(float),
-                        rows_score[keep],
-                        npos,
-                        errs,
-                        pred.score[tp_p],
-                    )
-                # Compact codes: status fits int8, GT rows int32 (the curves are computed above).
+                    md = metric_data(is_tp[keep].astype(float), rows_score[keep], npos, errs,
+                                     tp_conf)
                 results[(c, d, lca)] = ClassThresholdResult(
-                    md, rows, status.astype(np.int8), match.astype(np.int32)
+                    md, out_rows, status, np.asarray(match, dtype=np.int32)
                 )
-    res = EvalResult(preset, pred, gt, pred_keep, gt_keep, results)
+    res = EvalResult(preset, pred_all, gt, pred_keep, gt_keep, results)
     res.summary = summarize(res)
     res.summary["eval_time"] = time.perf_counter() - t0
     return res

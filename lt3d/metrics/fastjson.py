@@ -1,25 +1,35 @@
-"""A streaming, columnar reader of nuScenes submission JSON.
+"""A one-pass, columnar reader of nuScenes submission JSON.
 
 A submission is one JSON object ``{"meta": {...}, "results": {sample_token: [box, ...]}}`` that
 can be hundreds of MB. Parsing it into Python objects costs seconds and GBs; this reader instead
+maps the file and walks its bytes once with a compiled (numba) parser that validates the JSON
+grammar and writes every box straight into preallocated arrays: the numbers parsed to doubles
+(:mod:`lt3d.metrics.floatparse`: correctly rounded, the same double as Python's ``float()``),
+the class and attribute names interned to small integer codes. No intermediate text, no Python
+object per box.
 
-1. streams the file in blocks through a small compiled state machine (numba) that finds the
-   ``results`` mapping, its keys, and each box object, and copies the box objects as one compact
-   line each (whitespace outside strings dropped; the non-standard ``NaN`` literal that Python's
-   json writes becomes ``null``);
-2. on two worker threads, transcodes those lines to CSV rows of fixed columns
-   (:data:`CSV_COLUMNS`, another compiled pass) and parses them with Arrow's CSV reader.
+Memory stays bounded: the parser pauses every few MiB at a box boundary, and the pages of the
+mapping already consumed are released (``MADV_DONTNEED``); the output arrays are allocated for
+an upper bound of the box count, but only the pages written become resident.
 
-Float parsing is Arrow's (correctly rounded), so values are bit-identical to Python's ``json``.
-Anything the fast path cannot vouch for (malformed JSON, a missing field, a string score, a type
-Arrow refuses) is re-read with Python's ``json`` to give the exact error or the devkit's value.
+Values as Python's ``json`` + ``float()`` see them: ``NaN``/``Infinity`` literals, integers
+(``-0`` is ``0.0``); a ``null`` in a vector is NaN (as in earlier versions of this reader). The
+rare boxes with a number the fast algorithm cannot round with certainty (more than 19
+significant digits, subnormals, overflow, near-halfway cases) are re-read exactly: the box's own
+text with Python's ``json``, while its pages are still mapped.
+
+Anything the fast path cannot vouch for (malformed JSON, a missing field, a string score, an
+escaped or non-ASCII field name, a string outside ``meta`` that is not ASCII, ...) raises
+:class:`FastPathError`; the caller re-reads the file with Python's ``json``, which gives the
+exact error or the devkit's value. The fuzz tests check that whatever this reader accepts, Python's
+``json`` reads the same values from the file.
 """
 
 from __future__ import annotations
 
-import io
 import json
-from concurrent.futures import Future, ThreadPoolExecutor
+import mmap
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,200 +38,18 @@ import numpy as np
 import pyarrow as pa
 from numba import njit
 
-from lt3d.typing import NDArrayI64
-
-_BLOCK = 1 << 23  # 8 MiB of input per read
-_FLUSH = 1 << 23  # parse the NDJSON buffer once it holds 8 MiB
-
-# State vector indices.
-_DEPTH, _INSTR, _ESC, _MODE, _RESNEXT, _SKIP, _NKEYS, _NBOX, _ERR, _KEYSTART, _META0, _META1 = (
-    range(12)
+from lt3d.metrics.floatparse import (
+    EXACT_NEEDED,
+    INVALID,
+    OK,
+    load_u8,
+    load_u64,
+    parse_number,
+    table_addresses,
 )
-# Modes.
-_TOP, _RESULTS, _BOX = 0, 1, 2
+from lt3d.typing import NDArrayF64, NDArrayI32, NDArrayI64
 
-
-class FastPathError(Exception):
-    """The fast path cannot read this file; the caller falls back to Python's json."""
-
-
-@njit(cache=True, nogil=True)
-def _scan(
-    buf: np.ndarray,
-    n: int,
-    base: int,
-    st: np.ndarray,
-    out: np.ndarray,
-    out_len: int,
-    box_key: np.ndarray,
-    keys: np.ndarray,
-    key_len: np.ndarray,
-    word: np.ndarray,
-) -> tuple[int, int]:
-    """Consume ``buf[:n]``; return (bytes consumed, new out_len). Stops early to flush."""
-    i = 0
-    while i < n:
-        mode = st[_MODE]
-        if mode == _BOX and st[_SKIP] == 0:
-            # Fast runs: copy plain bytes of a box until a byte that needs the state machine.
-            if st[_INSTR] == 1:
-                while i < n:
-                    c = buf[i]
-                    if c == 34 or c == 92 or st[_ESC] == 1:
-                        break
-                    out[out_len] = c
-                    out_len += 1
-                    i += 1
-            else:
-                while i < n:
-                    c = buf[i]
-                    if c == 32:
-                        i += 1
-                        continue
-                    if (
-                        c == 34
-                        or c == 123
-                        or c == 125
-                        or c == 91
-                        or c == 93
-                        or c == 78
-                        or c == 10
-                        or c == 13
-                        or c == 9
-                    ):
-                        break
-                    out[out_len] = c
-                    out_len += 1
-                    i += 1
-            if i >= n:
-                break
-        c = buf[i]
-        if st[_SKIP] > 0:
-            st[_SKIP] -= 1
-            i += 1
-            continue
-        if st[_INSTR] == 1:
-            d = st[_DEPTH]
-            if mode == _BOX:
-                out[out_len] = c
-                out_len += 1
-            closing = c == 34 and st[_ESC] == 0
-            if not closing:
-                if mode == _RESULTS and d == 2:
-                    if key_len[0] >= keys.shape[0]:
-                        st[_ERR] = 5
-                        return i, out_len
-                    keys[key_len[0]] = c
-                    key_len[0] += 1
-                elif mode == _TOP and d == 1 and word[0] < 15:
-                    word[1 + word[0]] = c
-                    word[0] += 1
-            if st[_ESC] == 1:
-                st[_ESC] = 0
-            elif c == 92:
-                st[_ESC] = 1
-            elif closing:
-                st[_INSTR] = 0
-                if mode == _RESULTS and d == 2:
-                    st[_NKEYS] += 1
-                    if st[_NKEYS] >= key_len.shape[0]:
-                        st[_ERR] = 5
-                        return i, out_len
-                    key_len[st[_NKEYS]] = key_len[0]
-                elif mode == _TOP and d == 1:
-                    r = word[0] == 7
-                    if r:
-                        ref = (114, 101, 115, 117, 108, 116, 115)
-                        for j in range(7):
-                            if word[1 + j] != ref[j]:
-                                r = False
-                    m = word[0] == 4
-                    if m:
-                        refm = (109, 101, 116, 97)
-                        for j in range(4):
-                            if word[1 + j] != refm[j]:
-                                m = False
-                    st[_RESNEXT] = 1 if r else (2 if m else 0)
-            i += 1
-            continue
-        if out_len > out.shape[0] - 16:
-            st[_ERR] = 4
-            return i, out_len
-        if mode == _RESULTS and c != 32 and c != 10 and c != 13 and c != 9:
-            d = st[_DEPTH]
-            if d == 2 and not (c == 58 or c == 44 or c == 34 or c == 91 or c == 125):
-                st[_ERR] = 3  # a sample's value is not a list
-                return i, out_len
-            if d == 3 and not (c == 44 or c == 123 or c == 93):
-                st[_ERR] = 3  # a list element is not a box object
-                return i, out_len
-        # outside strings
-        if c == 34:
-            st[_INSTR] = 1
-            if mode == _BOX:
-                out[out_len] = c
-                out_len += 1
-            elif mode == _TOP and st[_DEPTH] == 1:
-                word[0] = 0
-        elif c == 123 or c == 91:  # { [
-            d = st[_DEPTH]
-            if mode == _TOP and d == 1 and st[_RESNEXT] == 1:
-                if c == 91:
-                    st[_ERR] = 2  # results is a list
-                    return i, out_len
-                mode = _RESULTS
-                st[_MODE] = _RESULTS
-            elif mode == _TOP and d == 1 and st[_RESNEXT] == 2 and st[_META0] < 0:
-                st[_META0] = base + i
-            elif mode == _RESULTS and d == 3 and c == 123:
-                mode = _BOX
-                st[_MODE] = _BOX
-                box_key[st[_NBOX]] = st[_NKEYS] - 1
-            if mode == _BOX:
-                out[out_len] = c
-                out_len += 1
-            st[_DEPTH] = d + 1
-        elif c == 125 or c == 93:  # } ]
-            d = st[_DEPTH] - 1
-            st[_DEPTH] = d
-            if d < 0:
-                st[_ERR] = 1
-                return i, out_len
-            if mode == _BOX:
-                out[out_len] = c
-                out_len += 1
-                if d == 3:
-                    out[out_len] = 10
-                    out_len += 1
-                    st[_NBOX] += 1
-                    st[_MODE] = _RESULTS
-                    if out_len > _FLUSH or st[_NBOX] >= box_key.shape[0]:
-                        return i + 1, out_len
-            elif mode == _RESULTS and d == 1:
-                st[_MODE] = _TOP
-                st[_RESNEXT] = 0
-            elif mode == _TOP and d == 1 and st[_META0] >= 0 and st[_META1] < 0:
-                st[_META1] = base + i + 1
-        elif mode == _BOX:
-            if c == 78:  # N(aN) -> null
-                out[out_len] = 110
-                out[out_len + 1] = 117
-                out[out_len + 2] = 108
-                out[out_len + 3] = 108
-                out_len += 4
-                st[_SKIP] = 2
-            elif c == 10 or c == 13 or c == 9 or c == 32:
-                pass
-            else:
-                out[out_len] = c
-                out_len += 1
-        elif c == 44 and mode == _TOP and st[_DEPTH] == 1:
-            st[_RESNEXT] = 0
-        i += 1
-    return i, out_len
-
-
-# CSV columns the compact box lines are transcoded to (see :func:`_to_csv`).
+#: Box columns of :attr:`RawSubmission.boxes` (the CSV layout of earlier versions).
 CSV_COLUMNS = (
     "sample",
     "tx",
@@ -240,239 +68,800 @@ CSV_COLUMNS = (
     "detection_name",
     "attribute_name",
 )
-_FIELD_NAMES = (
-    "translation",
-    "size",
-    "rotation",
-    "velocity",
-    "detection_score",
-    "detection_name",
-    "attribute_name",
+
+_PAUSE = 1 << 24  # bytes of input between pauses (the pages behind are released)
+_MIN_BOX_BYTES = 100  # no box object is shorter: the box count is at most size / this
+_KEY_CAP = 1 << 14  # initial capacity of the key list (grown when full)
+_EXACT_CAP = 1 << 10  # boxes with a number to convert exactly, between two pauses
+
+# State vector indices.
+_STATE, _FIRST, _POS, _NBOX, _NKEYS, _META0, _META1, _NRES, _NFB, _ERRPOS, _NNAMES = range(11)
+# Parser states (the points where it can pause and resume).
+_S_DOC, _S_TOP_KEY, _S_TOP_NEXT, _S_RES_KEY, _S_LIST, _S_LIST_NEXT, _S_RES_NEXT, _S_END = range(8)
+# Return codes (negative: the fast path gives up, see _MESSAGES).
+_DONE, _PAUSED, _FULL_BOXES, _FULL_KEYS, _FULL_EXACT = range(5)
+# Field ids of a box; the numbers of a box are stored in this order (13 columns).
+_F_TRANS, _F_SIZE, _F_ROT, _F_VEL, _F_SCORE, _F_NAME, _F_ATTR, _F_OTHER = range(8)
+_REQUIRED = (1 << _F_TRANS) | (1 << _F_SIZE) | (1 << _F_ROT) | (1 << _F_VEL)
+_REQUIRED |= (1 << _F_SCORE) | (1 << _F_NAME)
+_NCOL = 13
+_MAX_NAMES = 64
+_MAX_NAME_LEN = 64
+_HASH_SIZE = 256
+
+
+def _word(text: str, last: bool = False) -> np.uint64:
+    """The first (or last) 8 bytes of ``text`` as a little-endian uint64 (zero-padded)."""
+    b = text.encode()
+    b = b[-8:] if last else b[:8]
+    return np.uint64(int.from_bytes(b.ljust(8, b"\0"), "little"))
+
+
+_W_TRANS, _W_TRANS_END = _word("translation"), _word("translation", True)
+_W_SIZE = _word("size")
+_W_ROT, _W_VEL = _word("rotation"), _word("velocity")
+_W_DET, _W_SCORE_END, _W_NAME_END = (
+    _word("detection"), _word("detection_score", True), _word("detection_name", True)
 )
-_FIELD_LEN = np.array([3, 3, 4, 2, 1, 0, 0], dtype=np.int64)
-_FIELD_SLOT = np.array([0, 3, 6, 10, 12, 13, 14], dtype=np.int64)
-_NAMES_BLOB = np.frombuffer("".join(_FIELD_NAMES).encode(), dtype=np.uint8).copy()
-_NAMES_OFF = np.cumsum([0, *[len(n) for n in _FIELD_NAMES]]).astype(np.int64)
+_W_ATTR, _W_ATTR_END = _word("attribute_name"), _word("attribute_name", True)
+_W_INF = _word("Infinity")
+_M32 = np.uint64(0xFFFFFFFF)
+_X01 = np.uint64(0x0101010101010101)
+_X20 = np.uint64(0x2020202020202020)
+_X22 = np.uint64(0x2222222222222222)
+_X5C = np.uint64(0x5C5C5C5C5C5C5C5C)
+_X80 = np.uint64(0x8080808080808080)
+_FNV_BASIS = 2166136261
+
+_MESSAGES = {
+    -1: "malformed JSON",
+    -2: "results is not a mapping of sample tokens to box lists",
+    -3: "a box is not an object",
+    -4: "a box field name is escaped or not ASCII",
+    -5: "a box field has a type or shape the fast path does not take",
+    -6: "a box lacks a field (the exact reader applies the devkit's rule)",
+    -7: "a box repeats a field",
+    -8: "a name is escaped, not ASCII or too long, or there are too many distinct names",
+    -9: "a string outside meta is not ASCII",
+    -10: "nesting too deep",
+    -11: "results appears twice",
+}
+
+
+class FastPathError(Exception):
+    """The fast path cannot read this file; the caller falls back to Python's json."""
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _b(a: int, i: int, n: int) -> int:  # pragma: no cover - compiled
+    """The byte at ``a + i``, 0 past the end."""
+    return load_u8(a, i) if i < n else 0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ws(a: int, i: int, n: int) -> int:  # pragma: no cover - compiled
+    while i < n:
+        c = load_u8(a, i)
+        if c == 32 or c == 10 or c == 13 or c == 9:
+            i += 1
+        else:
+            break
+    return i
 
 
 @njit(cache=True, nogil=True)
-def _is_num(c: int) -> bool:  # pragma: no cover - compiled
-    return (48 <= c <= 57) or c == 45 or c == 43 or c == 46 or c == 101 or c == 69
+def _string(a: int, i: int, n: int) -> tuple[int, int]:  # pragma: no cover - compiled
+    """Scan the string whose quote is at ``a + i``: (index after it, flags); (-1, 0) if invalid.
 
-
-@njit(cache=True, nogil=True)
-def _skip_value(b: np.ndarray, pos: int, n: int) -> int:  # pragma: no cover - compiled
-    """Index after the JSON value starting at ``pos`` (compact input, no whitespace)."""
-    depth = 0
-    instr = False
-    esc = False
-    while pos < n:
-        c = b[pos]
-        if instr:
-            if esc:
-                esc = False
-            elif c == 92:
-                esc = True
-            elif c == 34:
-                instr = False
-                if depth == 0:
-                    return pos + 1
-        elif c == 34:
-            instr = True
-        elif c == 91 or c == 123:
-            depth += 1
-        elif c == 93 or c == 125:
-            if depth == 0:
-                return pos
-            depth -= 1
-            if depth == 0:
-                return pos + 1
-        elif c == 44 and depth == 0:
-            return pos
-        pos += 1
-    return -1
-
-
-@njit(cache=True, nogil=True)
-def _to_csv(
-    b: np.ndarray,
-    n: int,
-    box_key: np.ndarray,
-    out: np.ndarray,
-    names_blob: np.ndarray,
-    names_off: np.ndarray,
-    field_len: np.ndarray,
-    field_slot: np.ndarray,
-) -> tuple[int, int]:
-    """Compact box lines -> CSV rows (``CSV_COLUMNS``). Returns (bytes written, error code)."""
-    pos = 0
-    o = 0
-    box = 0
-    starts = np.empty(15, dtype=np.int64)
-    ends = np.empty(15, dtype=np.int64)
-    counts = np.empty(7, dtype=np.int64)
-    while pos < n:
-        if b[pos] != 123:
-            return o, 10
-        pos += 1
-        for k in range(15):
-            starts[k] = -1
-        for k in range(7):
-            counts[k] = 0
-        while True:
-            if pos >= n:
-                return o, 11
-            c = b[pos]
-            if c == 125:
-                pos += 1
+    Flags: 1 it has (valid) escapes, 2 it has non-ASCII bytes.
+    """
+    i += 1
+    flags = 0
+    while True:
+        # Eight bytes at a time while none is a quote, a backslash, a control or non-ASCII byte.
+        while i + 8 <= n:
+            v = load_u64(a, i)
+            x1 = v ^ _X22
+            x2 = v ^ _X5C
+            hit = ((x1 - _X01) & ~x1) | ((x2 - _X01) & ~x2) | ((v - _X20) & ~v) | v
+            if hit & _X80:
                 break
+            i += 8
+        if i >= n:
+            return -1, 0
+        c = load_u8(a, i)
+        if c == 34:
+            return i + 1, flags
+        if c == 92:
+            flags |= 1
+            e = _b(a, i + 1, n)
+            if e == 117:  # \uXXXX
+                if i + 6 > n:
+                    return -1, 0
+                for k in range(2, 6):
+                    h = load_u8(a, i + k)
+                    if not ((48 <= h <= 57) or (65 <= h <= 70) or (97 <= h <= 102)):
+                        return -1, 0
+                i += 6
+                continue
+            if not (
+                e == 34 or e == 92 or e == 47 or e == 98 or e == 102 or e == 110 or e == 114
+                or e == 116
+            ):
+                return -1, 0
+            i += 2
+            continue
+        if c < 32:
+            return -1, 0
+        if c >= 128:
+            flags |= 2
+        i += 1
+
+
+@njit(cache=True, nogil=True)
+def _literal(a: int, i: int, n: int) -> tuple[int, float]:  # pragma: no cover - compiled
+    """``NaN``, ``Infinity`` or ``-Infinity`` at ``a + i`` (Python's json extensions)."""
+    if _b(a, i, n) == 78:
+        if _b(a, i + 1, n) == 97 and _b(a, i + 2, n) == 78:
+            return i + 3, np.nan
+        return -1, 0.0
+    neg = _b(a, i, n) == 45
+    j = i + 1 if neg else i
+    if j + 8 > n or load_u64(a, j) != _W_INF:
+        return -1, 0.0
+    return j + 8, (-np.inf if neg else np.inf)
+
+
+@njit(cache=True, nogil=True)
+def _number(
+    a: int, i: int, n: int, tab: int, p10: int, null_ok: bool
+) -> tuple[int, int, float]:  # pragma: no cover - compiled
+    """A number, ``NaN``/``Infinity``/``-Infinity`` (and ``null`` as NaN if ``null_ok``).
+
+    Returns (index after it, status, value); status as :func:`parse_number`, or -5 for a value
+    of another type.
+    """
+    c = _b(a, i, n)
+    if c == 78 or c == 73 or (c == 45 and _b(a, i + 1, n) == 73):
+        j, v = _literal(a, i, n)
+        return j, (OK if j >= 0 else INVALID), v
+    if c == 110:
+        if (
+            null_ok and _b(a, i + 1, n) == 117 and _b(a, i + 2, n) == 108
+            and _b(a, i + 3, n) == 108
+        ):
+            return i + 4, OK, np.nan
+        return i, -5, 0.0
+    if not (c == 45 or 48 <= c <= 57):
+        return i, -5, 0.0
+    return parse_number(a, i, n, tab, p10)
+
+
+@njit(cache=True, nogil=True)
+def _skip_value(
+    a: int, i: int, n: int, tab: int, p10: int, allow_utf8: bool
+) -> int:  # pragma: no cover - compiled
+    """Index after the (validated) JSON value at ``a + i``, or a negative error code."""
+    depth = 0
+    objects = 0  # bit d: the container at depth d is an object
+    while True:
+        # A value starts here.
+        i = _ws(a, i, n)
+        c = _b(a, i, n)
+        opened = False
+        if c == 123 or c == 91:
+            j = _ws(a, i + 1, n)
+            if _b(a, j, n) == (125 if c == 123 else 93):
+                i = j + 1
+            else:
+                if depth >= 62:
+                    return -10
+                if c == 123:
+                    objects |= 1 << depth
+                else:
+                    objects &= ~(1 << depth)
+                depth += 1
+                i = j
+                opened = True
+                if c == 123:
+                    if _b(a, i, n) != 34:
+                        return -1
+                    i, fl = _string(a, i, n)
+                    if i < 0:
+                        return -1
+                    if fl & 2 and not allow_utf8:
+                        return -9
+                    i = _ws(a, i, n)
+                    if _b(a, i, n) != 58:
+                        return -1
+                    i += 1
+        elif c == 34:
+            i, fl = _string(a, i, n)
+            if i < 0:
+                return -1
+            if fl & 2 and not allow_utf8:
+                return -9
+        elif c == 116:  # true
+            if not (_b(a, i + 1, n) == 114 and _b(a, i + 2, n) == 117 and _b(a, i + 3, n) == 101):
+                return -1
+            i += 4
+        elif c == 102:  # false
+            if not (
+                _b(a, i + 1, n) == 97 and _b(a, i + 2, n) == 108 and _b(a, i + 3, n) == 115
+                and _b(a, i + 4, n) == 101
+            ):
+                return -1
+            i += 5
+        else:
+            i, st, _ = _number(a, i, n, tab, p10, True)
+            if st < 0:
+                return -1
+        if opened:
+            continue
+        # After a value: close containers, or go on to the next element.
+        while True:
+            if depth == 0:
+                return i
+            i = _ws(a, i, n)
+            c = _b(a, i, n)
+            is_obj = (objects >> (depth - 1)) & 1
             if c == 44:
-                pos += 1
+                i += 1
+                if is_obj:
+                    i = _ws(a, i, n)
+                    if _b(a, i, n) != 34:
+                        return -1
+                    i, fl = _string(a, i, n)
+                    if i < 0:
+                        return -1
+                    if fl & 2 and not allow_utf8:
+                        return -9
+                    i = _ws(a, i, n)
+                    if _b(a, i, n) != 58:
+                        return -1
+                    i += 1
+                break
+            if (is_obj and c == 125) or (not is_obj and c == 93):
+                i += 1
+                depth -= 1
+                continue
+            return -1
+
+
+@njit(cache=True, nogil=True)
+def _field_id(a: int, s: int, e: int, n: int) -> int:  # pragma: no cover - compiled
+    """Which box field the key ``a[s:e]`` names (``_F_OTHER`` for any other key)."""
+    ln = e - s
+    if ln == 4:
+        if s + 8 <= n and (load_u64(a, s) & _M32) == _W_SIZE:
+            return _F_SIZE
+        return _F_OTHER
+    if ln < 8:
+        return _F_OTHER
+    first = load_u64(a, s)
+    last = load_u64(a, e - 8)
+    if ln == 11:
+        return _F_TRANS if first == _W_TRANS and last == _W_TRANS_END else _F_OTHER
+    if ln == 8:
+        if first == _W_ROT:
+            return _F_ROT
+        return _F_VEL if first == _W_VEL else _F_OTHER
+    if ln == 15:
+        return _F_SCORE if first == _W_DET and last == _W_SCORE_END else _F_OTHER
+    if ln == 14:
+        if first == _W_DET and last == _W_NAME_END:
+            return _F_NAME
+        return _F_ATTR if first == _W_ATTR and last == _W_ATTR_END else _F_OTHER
+    return _F_OTHER
+
+
+@njit(cache=True, nogil=True)
+def _hash(a: int, s: int, e: int) -> int:  # pragma: no cover - compiled
+    h = _FNV_BASIS
+    for k in range(s, e):
+        h = ((h ^ load_u8(a, k)) * 16777619) & 0xFFFFFFFF
+    return h
+
+
+@njit(cache=True, nogil=True)
+def _same(a: int, p: int, q: int, ln: int) -> bool:  # pragma: no cover - compiled
+    for k in range(ln):
+        if load_u8(a, p + k) != load_u8(a, q + k):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _parse(
+    a: int,
+    n: int,
+    limit: int,
+    st: NDArrayI64,
+    vals: NDArrayF64,
+    ints: NDArrayI32,
+    keys: NDArrayI64,
+    exact: NDArrayI64,
+    names: NDArrayI64,
+    htab: NDArrayI32,
+    tab: int,
+    p10: int,
+) -> int:  # pragma: no cover - compiled
+    """Run the document state machine from ``st`` until done, a pause point or an error.
+
+    ``a``/``n``: address and length of the file's bytes. Outputs, by box row: ``vals`` (the 13
+    numbers), ``ints`` (name code, attribute code, sample key); by key: ``keys`` (start, end,
+    flags of the key string); ``exact`` (row, start, end) of the boxes with a number to convert
+    exactly; ``names`` (position, length) of each distinct name, found through ``htab``.
+    """
+    i = st[_POS]
+    state = st[_STATE]
+    first = st[_FIRST]
+    box_cap = vals.shape[0]
+    code = _DONE
+    while True:
+        i = _ws(a, i, n)
+        c = _b(a, i, n)
+        if state == _S_LIST:
+            if c == 93 and first == 1:
+                i += 1
+                state = _S_RES_NEXT
+                continue
+            if c != 123:
+                code = -3 if i < n else -1
+                break
+            row = st[_NBOX]
+            if row >= box_cap:
+                code = _FULL_BOXES
+                break
+            if st[_NFB] >= exact.shape[0]:
+                code = _FULL_EXACT
+                break
+            # -- one box ------------------------------------------------------------------
+            j = _ws(a, i + 1, n)
+            seen = 0
+            needs_exact = False
+            err = 0
+            ints[row, 1] = 0  # attribute '' unless given
+            if _b(a, j, n) == 125:
+                err = -6
+            while err == 0:
+                if _b(a, j, n) != 34:
+                    err = -1
+                    break
+                ks = j + 1
+                j, fl = _string(a, j, n)
+                if j < 0:
+                    err = -1
+                    break
+                if fl:
+                    err = -4
+                    break
+                f = _field_id(a, ks, j - 1, n)
+                j = _ws(a, j, n)
+                if _b(a, j, n) != 58:
+                    err = -1
+                    break
+                j = _ws(a, j + 1, n)
+                if f != _F_OTHER:
+                    if seen & (1 << f):
+                        err = -7
+                        break
+                    seen |= 1 << f
+                if f <= _F_VEL:
+                    base = 0 if f == _F_TRANS else 3 if f == _F_SIZE else 6 if f == _F_ROT else 10
+                    cnt = 4 if f == _F_ROT else (2 if f == _F_VEL else 3)
+                    if _b(a, j, n) != 91:
+                        err = -5
+                        break
+                    j = _ws(a, j + 1, n)
+                    for k in range(cnt):
+                        if k > 0:
+                            if _b(a, j, n) != 44:
+                                err = -5
+                                break
+                            j = _ws(a, j + 1, n)
+                        j, s_, v = _number(a, j, n, tab, p10, True)
+                        if s_ < 0:
+                            err = s_
+                            break
+                        if s_ == EXACT_NEEDED:
+                            needs_exact = True
+                        vals[row, base + k] = v
+                        j = _ws(a, j, n)
+                    if err:
+                        break
+                    if _b(a, j, n) != 93:
+                        err = -5
+                        break
+                    j += 1
+                elif f == _F_SCORE:
+                    j, s_, v = _number(a, j, n, tab, p10, False)
+                    if s_ < 0:
+                        err = s_
+                        break
+                    if s_ == EXACT_NEEDED:
+                        needs_exact = True
+                    vals[row, 12] = v
+                elif f == _F_NAME or f == _F_ATTR:
+                    if _b(a, j, n) != 34:
+                        err = -5
+                        break
+                    s0 = j + 1
+                    j, fl = _string(a, j, n)
+                    if j < 0:
+                        err = -1
+                        break
+                    if fl:
+                        err = -8
+                        break
+                    ln = j - 1 - s0
+                    h = _hash(a, s0, j - 1) & (_HASH_SIZE - 1)
+                    name_code = -1
+                    while True:
+                        cand = htab[h]
+                        if cand < 0:
+                            nn = st[_NNAMES]
+                            if nn < names.shape[0] and ln <= _MAX_NAME_LEN:
+                                names[nn, 0] = s0
+                                names[nn, 1] = ln
+                                htab[h] = nn
+                                st[_NNAMES] = nn + 1
+                                name_code = nn
+                            break
+                        if names[cand, 1] == ln and _same(a, names[cand, 0], s0, ln):
+                            name_code = cand
+                            break
+                        h = (h + 1) & (_HASH_SIZE - 1)
+                    if name_code < 0:
+                        err = -8
+                        break
+                    ints[row, 0 if f == _F_NAME else 1] = name_code
+                else:
+                    j = _skip_value(a, j, n, tab, p10, False)
+                    if j < 0:
+                        err = j
+                        break
+                j = _ws(a, j, n)
+                c2 = _b(a, j, n)
+                if c2 == 125:
+                    j += 1
+                    break
+                if c2 != 44:
+                    err = -1
+                    break
+                j = _ws(a, j + 1, n)
+            if err == 0 and (seen & _REQUIRED) != _REQUIRED:
+                err = -6
+            if err:
+                code = err
+                break
+            if needs_exact:
+                k = st[_NFB]
+                exact[k, 0] = row
+                exact[k, 1] = i
+                exact[k, 2] = j
+                st[_NFB] = k + 1
+            ints[row, 2] = st[_NKEYS] - 1
+            st[_NBOX] = row + 1
+            i = j
+            state = _S_LIST_NEXT
+        elif state == _S_LIST_NEXT:
+            if c == 44:
+                i += 1
+                state = _S_LIST
+                first = 0
+                if i >= limit:
+                    code = _PAUSED
+                    break
+            elif c == 93:
+                i += 1
+                state = _S_RES_NEXT
+            else:
+                code = -1
+                break
+        elif state == _S_RES_KEY:
+            if c == 125 and first == 1:
+                i += 1
+                state = _S_TOP_NEXT
                 continue
             if c != 34:
-                return o, 12
-            ks = pos + 1
-            ke = ks
-            bs = False
-            while ke < n and b[ke] != 34:
-                if b[ke] == 92:
-                    bs = True
-                    ke += 1
-                ke += 1
-            pos = ke + 1
-            if pos >= n or b[pos] != 58:
-                return o, 13
-            pos += 1
-            fid = 7
-            if not bs:
-                klen = ke - ks
-                for f in range(7):
-                    if names_off[f + 1] - names_off[f] == klen:
-                        same = True
-                        for j in range(klen):
-                            if b[ks + j] != names_blob[names_off[f] + j]:
-                                same = False
-                                break
-                        if same:
-                            fid = f
-                            break
-            if fid <= 3:
-                if b[pos] != 91:
-                    return o, 14
-                pos += 1
-                cnt = 0
-                while True:
-                    c = b[pos]
-                    if c == 93:
-                        pos += 1
-                        break
-                    if c == 44:
-                        pos += 1
-                        continue
-                    ts = pos
-                    while pos < n and b[pos] != 44 and b[pos] != 93:
-                        c = b[pos]
-                        if not _is_num(c) and not (
-                            pos - ts < 4 and (c == 110 or c == 117 or c == 108)
-                        ):
-                            return o, 15
-                        pos += 1
-                    if cnt < field_len[fid]:
-                        starts[field_slot[fid] + cnt] = ts
-                        ends[field_slot[fid] + cnt] = pos
-                    cnt += 1
-                if cnt != field_len[fid]:
-                    return o, 16
-                counts[fid] = cnt
-            elif fid == 4:
-                ts = pos
-                while pos < n and b[pos] != 44 and b[pos] != 125:
-                    if not _is_num(b[pos]):
-                        return o, 17  # a string, null or other: the exact reader decides
-                    pos += 1
-                starts[12] = ts
-                ends[12] = pos
-                counts[4] = 1
-            elif fid == 5 or fid == 6:
-                if b[pos] != 34:
-                    return o, 18
-                ts = pos + 1
-                pos = ts
-                while pos < n and b[pos] != 34:
-                    if b[pos] == 92 or b[pos] == 44:
-                        return o, 19
-                    pos += 1
-                starts[field_slot[fid]] = ts
-                ends[field_slot[fid]] = pos
-                pos += 1
-                counts[fid] = 1
+                code = -1
+                break
+            if i >= limit:
+                code = _PAUSED
+                break
+            k = st[_NKEYS]
+            if k >= keys.shape[0]:
+                code = _FULL_KEYS
+                break
+            ks = i + 1
+            i, fl = _string(a, i, n)
+            if i < 0:
+                code = -1
+                break
+            keys[k, 0] = ks
+            keys[k, 1] = i - 1
+            keys[k, 2] = fl
+            st[_NKEYS] = k + 1
+            i = _ws(a, i, n)
+            if _b(a, i, n) != 58:
+                code = -1
+                break
+            i = _ws(a, i + 1, n)
+            if _b(a, i, n) != 91:
+                code = -2 if i < n else -1
+                break
+            i += 1
+            state = _S_LIST
+            first = 1
+        elif state == _S_RES_NEXT:
+            if c == 44:
+                i += 1
+                state = _S_RES_KEY
+                first = 0
+            elif c == 125:
+                i += 1
+                state = _S_TOP_NEXT
             else:
-                pos = _skip_value(b, pos, n)
-                if pos < 0:
-                    return o, 20
-        if pos < n and b[pos] == 10:
-            pos += 1
-        for f in range(6):
-            if counts[f] == 0:
-                return o, 21  # a field is missing: the exact reader decides
-        # sample index
-        v = box_key[box]
-        if v == 0:
-            out[o] = 48
-            o += 1
-        else:
-            digits = 0
-            t = v
-            while t > 0:
-                digits += 1
-                t //= 10
-            for j in range(digits - 1, -1, -1):
-                out[o + j] = 48 + v % 10
-                v //= 10
-            o += digits
-        for k in range(15):
-            out[o] = 44
-            o += 1
-            if starts[k] >= 0:
-                if not (k < 12 and b[starts[k]] == 110):  # null -> empty (NaN)
-                    for j in range(starts[k], ends[k]):
-                        out[o] = b[j]
-                        o += 1
-        out[o] = 10
-        o += 1
-        box += 1
-    return o, 0
+                code = -1
+                break
+        elif state == _S_DOC:
+            if c != 123:
+                code = -1
+                break
+            i += 1
+            state = _S_TOP_KEY
+            first = 1
+        elif state == _S_TOP_KEY:
+            if c == 125 and first == 1:
+                i += 1
+                state = _S_END
+                continue
+            if c != 34:
+                code = -1
+                break
+            ks = i + 1
+            i, fl = _string(a, i, n)
+            if i < 0:
+                code = -1
+                break
+            ke = i - 1
+            i = _ws(a, i, n)
+            if _b(a, i, n) != 58:
+                code = -1
+                break
+            i = _ws(a, i + 1, n)
+            is_results = fl == 0 and ke - ks == 7 and _same_text_results(a, ks)
+            is_meta = fl == 0 and ke - ks == 4 and _same_text_meta(a, ks)
+            if is_results:
+                if st[_NRES] > 0:
+                    code = -11
+                    break
+                st[_NRES] = 1
+                if _b(a, i, n) != 123:
+                    code = -2
+                    break
+                i += 1
+                state = _S_RES_KEY
+                first = 1
+            else:
+                j = _skip_value(a, i, n, tab, p10, is_meta)
+                if j < 0:
+                    code = j
+                    break
+                if is_meta:
+                    st[_META0] = i
+                    st[_META1] = j
+                i = j
+                state = _S_TOP_NEXT
+        elif state == _S_TOP_NEXT:
+            if c == 44:
+                i += 1
+                state = _S_TOP_KEY
+                first = 0
+            elif c == 125:
+                i += 1
+                state = _S_END
+            else:
+                code = -1
+                break
+        else:  # _S_END
+            if i < n:
+                code = -1
+            break
+    st[_POS] = i
+    st[_STATE] = state
+    st[_FIRST] = first
+    if code < 0:
+        st[_ERRPOS] = i
+    return code
 
 
-def _transcode_and_parse(lines: np.ndarray, box_key: np.ndarray) -> pa.Table:
-    csv = np.empty(lines.shape[0] + box_key.shape[0] * 24 + 64, dtype=np.uint8)
-    n_csv, err = _to_csv(
-        lines, lines.shape[0], box_key, csv, _NAMES_BLOB, _NAMES_OFF, _FIELD_LEN, _FIELD_SLOT
-    )
-    if err:
-        raise FastPathError(f"box layout the fast path does not take (code {err})")
-    return _parse_csv(csv[:n_csv].tobytes())
+@njit(cache=True, nogil=True)
+def _same_text_results(a: int, s: int) -> bool:  # pragma: no cover - compiled
+    ref = (114, 101, 115, 117, 108, 116, 115)
+    for k in range(7):
+        if load_u8(a, s + k) != ref[k]:
+            return False
+    return True
 
 
-def _parse_csv(data: bytes) -> pa.Table:
-    import pyarrow.csv as pc_csv
+@njit(cache=True, nogil=True)
+def _same_text_meta(a: int, s: int) -> bool:  # pragma: no cover - compiled
+    ref = (109, 101, 116, 97)
+    for k in range(4):
+        if load_u8(a, s + k) != ref[k]:
+            return False
+    return True
 
-    types = {c: pa.float64() for c in CSV_COLUMNS[1:14]}
-    names = pa.dictionary(pa.int32(), pa.string())
-    types.update({"sample": pa.int64(), "detection_name": names, "attribute_name": names})
+
+@dataclass(frozen=True)
+class SubmissionArrays:
+    """The boxes of a submission as arrays, in file order.
+
+    The vectors are column views of one (N, 13) array (a row per box).
+
+    Attributes:
+        meta: the ``meta`` value (``None`` if absent).
+        sample_keys: the ``results`` keys, in file order.
+        box_sample: (N,) index into ``sample_keys`` of each box.
+        xyz: (N, 3) ``translation``.
+        wlh: (N, 3) ``size``.
+        quat: (N, 4) ``rotation``.
+        vel: (N, 2) ``velocity`` (NaN where ``NaN`` or ``null``).
+        score: (N,) ``detection_score``.
+        name: (N,) ``detection_name`` as an index into ``names``.
+        attr: (N,) ``attribute_name`` as an index into ``names`` (a missing one is '').
+        names: the distinct name strings (``names[0] == ''``).
+    """
+
+    meta: Any
+    sample_keys: list[str]
+    box_sample: NDArrayI32
+    xyz: NDArrayF64
+    wlh: NDArrayF64
+    quat: NDArrayF64
+    vel: NDArrayF64
+    score: NDArrayF64
+    name: NDArrayI32
+    attr: NDArrayI32
+    names: list[str]
+
+    def __len__(self) -> int:
+        return int(self.score.shape[0])
+
+
+def _grown(a: np.ndarray, used: int) -> np.ndarray:
+    out = np.empty((a.shape[0] * 2, *a.shape[1:]), dtype=a.dtype)
+    out[:used] = a[:used]
+    return out
+
+
+def _exact_values(box: Any) -> list[float]:
+    """The 13 numbers of a box object parsed by Python's json, as the exact reader sees them."""
+    out: list[float] = []
     try:
-        return pc_csv.read_csv(
-            io.BytesIO(data),
-            read_options=pc_csv.ReadOptions(column_names=list(CSV_COLUMNS), block_size=1 << 22),
-            parse_options=pc_csv.ParseOptions(
-                quote_char=False, escape_char=False, double_quote=False
-            ),
-            convert_options=pc_csv.ConvertOptions(
-                column_types=types, null_values=[""], strings_can_be_null=False
-            ),
-        )
-    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
-        raise FastPathError(str(exc)) from None
+        for field, k in (("translation", 3), ("size", 3), ("rotation", 4), ("velocity", 2)):
+            v = box[field]
+            if not isinstance(v, list) or len(v) != k:
+                raise FastPathError(f"{field}: {v!r:.60}")
+            out += [float("nan") if x is None else float(x) for x in v]
+        out.append(float(box["detection_score"]))
+    except OverflowError:
+        raise FastPathError("an integer too large for a float") from None
+    return out
+
+
+def _read_arrays(path: Path) -> tuple[SubmissionArrays, bool]:
+    st = np.zeros(11, dtype=np.int64)
+    st[_META0] = -1
+    st[_META1] = -1
+    names = np.zeros((_MAX_NAMES, 2), dtype=np.int64)
+    htab = np.full(_HASH_SIZE, -1, dtype=np.int32)
+    htab[_FNV_BASIS & (_HASH_SIZE - 1)] = 0  # name code 0 is '' (a missing attribute_name)
+    st[_NNAMES] = 1
+    keys = np.empty((_KEY_CAP, 3), dtype=np.int64)
+    exact = np.empty((_EXACT_CAP, 3), dtype=np.int64)
+    tab, p10 = table_addresses()
+    with path.open("rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise FastPathError("empty file")
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    try:
+        n = len(mm)
+        # An upper bound of the box count (grown if not): only the pages written become resident.
+        vals = np.empty((n // _MIN_BOX_BYTES + 16, _NCOL))
+        ints = np.empty((n // _MIN_BOX_BYTES + 16, 3), dtype=np.int32)
+        if hasattr(mmap, "MADV_SEQUENTIAL"):
+            mm.madvise(mmap.MADV_SEQUENTIAL)
+        view = np.frombuffer(mm, dtype=np.uint8)
+        addr = int(view.ctypes.data)
+        released = 0
+        page = mmap.PAGESIZE
+        sample_keys: list[str] = []
+        name_list: list[str] = []
+        meta_text = b""
+        n_exact = 0
+        try:
+            while True:
+                code = _parse(addr, n, int(st[_POS]) + _PAUSE, st, vals, ints, keys, exact,
+                              names, htab, tab, p10)
+                if code < 0:
+                    raise FastPathError(
+                        f"{_MESSAGES.get(code, 'error')} (code {code}, byte {int(st[_ERRPOS])})"
+                    )
+                # Read what refers back to the bytes while their pages are still mapped.
+                for s, e, fl in keys[len(sample_keys) : int(st[_NKEYS])].tolist():
+                    piece = mm[s:e]
+                    try:
+                        key = json.loads(b'"' + piece + b'"') if fl & 1 else piece.decode()
+                    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                        raise FastPathError(f"sample key: {exc}") from None
+                    sample_keys.append(key)
+                for s, ln in names[len(name_list) : int(st[_NNAMES])].tolist():
+                    name_list.append(mm[s : s + ln].decode())
+                for row, s, e in exact[n_exact : int(st[_NFB])].tolist():
+                    vals[row] = _exact_values(json.loads(mm[s:e]))
+                n_exact = int(st[_NFB])
+                if st[_META0] >= 0 and not meta_text:
+                    meta_text = mm[int(st[_META0]) : int(st[_META1])]
+                if code == _DONE:
+                    break
+                if code == _FULL_BOXES:
+                    vals = _grown(vals, int(st[_NBOX]))
+                    ints = _grown(ints, int(st[_NBOX]))
+                elif code == _FULL_KEYS:
+                    keys = _grown(keys, int(st[_NKEYS]))
+                elif code == _FULL_EXACT:  # all read above: start the list again
+                    n_exact = 0
+                    st[_NFB] = 0
+                done = (int(st[_POS]) // page) * page
+                if done > released and hasattr(mmap, "MADV_DONTNEED"):
+                    mm.madvise(mmap.MADV_DONTNEED, released, done - released)
+                    released = done
+        finally:
+            del view
+        nb = int(st[_NBOX])
+        meta: Any = None
+        if meta_text:
+            try:
+                meta = json.loads(meta_text)
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise FastPathError(f"meta: {exc}") from None
+    finally:
+        mm.close()
+    vals = vals[:nb]
+    ints = ints[:nb]
+    arrays = SubmissionArrays(
+        meta=meta,
+        sample_keys=sample_keys,
+        box_sample=ints[:, 2],
+        xyz=vals[:, 0:3],
+        wlh=vals[:, 3:6],
+        quat=vals[:, 6:10],
+        vel=vals[:, 10:12],
+        score=vals[:, 12],
+        name=ints[:, 0],
+        attr=ints[:, 1],
+        names=name_list,
+    )
+    return arrays, bool(st[_NRES] > 0)
+
+
+def read_submission_arrays(path: str | Path) -> SubmissionArrays:
+    """Read a submission file into arrays (see the module docstring).
+
+    Raises:
+        FastPathError: the file is not readable by the fast path (malformed JSON, ``results``
+            missing, empty or not a mapping, an odd box). The caller re-reads it with json.
+        OSError: the file cannot be read.
+    """
+    path = Path(path)
+    arrays, has_results = _read_arrays(path)
+    if not has_results or not arrays.sample_keys:
+        raise FastPathError(f"{path}: no sample in results; re-read with json")
+    return arrays
 
 
 @dataclass(frozen=True)
@@ -484,7 +873,7 @@ class RawSubmission:
         has_results: whether a ``results`` mapping was found.
         sample_keys: the ``results`` keys, in file order.
         box_sample: (N,) index into ``sample_keys`` of each box.
-        boxes: the box columns (:data:`CSV_COLUMNS`), one row per box.
+        boxes: the box columns (:data:`CSV_COLUMNS`), one row per box; NaN numbers are null.
     """
 
     meta: Any
@@ -495,125 +884,21 @@ class RawSubmission:
 
 
 def read_submission_columns(path: str | Path) -> RawSubmission:
-    """Read a submission file into columns (see the module docstring).
+    """Read a submission file into an Arrow table of :data:`CSV_COLUMNS`.
 
     Raises:
-        FastPathError: the file is not readable by the fast path (malformed JSON, ``results``
-            not a mapping, values Arrow refuses). The caller re-reads it with Python's json.
+        FastPathError: as :func:`read_submission_arrays`.
         OSError: the file cannot be read.
     """
-    path = Path(path)
-    size = path.stat().st_size
-    st = np.zeros(12, dtype=np.int64)
-    st[_META0] = -1
-    st[_META1] = -1
-    out = np.empty(_FLUSH + _BLOCK * 2 + 64, dtype=np.uint8)
-    box_cap = 1 << 16
-    box_key = np.empty(box_cap, dtype=np.int64)
-    keys = np.empty(min(max(1024, size), 1 << 26), dtype=np.uint8)
-    key_len = np.zeros(min(max(1024, size // 6 + 2), 1 << 21), dtype=np.int64)
-    word = np.zeros(16, dtype=np.int64)
-    tables: list[pa.Table] = []
-    sample_parts: list[NDArrayI64] = []
-    base = 0
-    out_len = 0
-
-    pending: list[tuple[Future[pa.Table], NDArrayI64, int]] = []
-    pool = ThreadPoolExecutor(max_workers=2)
-
-    def flush() -> None:
-        # Hand the compact box lines to the worker (CSV transcoding and Arrow parsing); the
-        # scan goes on meanwhile (two workers). At most two buffers wait: bounded memory.
-        nonlocal out_len
-        nb = int(st[_NBOX])
-        if out_len == 0 and nb == 0:
-            return
-        while len(pending) - len(tables) >= 2:
-            fut, _, _ = pending[len(tables)]
-            tables.append(fut.result())
-        keys_of_boxes = box_key[:nb].copy()
-        pending.append(
-            (
-                pool.submit(_transcode_and_parse, out[:out_len].copy(), keys_of_boxes),
-                keys_of_boxes,
-                nb,
-            )
-        )
-        st[_NBOX] = 0
-        out_len = 0
-
-    with path.open("rb") as f:
-        buf = np.empty(_BLOCK, dtype=np.uint8)
-        while True:
-            n = f.readinto(memoryview(buf))  # type: ignore[arg-type]
-            if not n:
-                break
-            pos = 0
-            while pos < n:
-                used, out_len = _scan(
-                    buf[pos:n],
-                    n - pos,
-                    base + pos,
-                    st,
-                    out,
-                    out_len,
-                    box_key,
-                    keys,
-                    key_len,
-                    word,
-                )
-                if st[_ERR]:
-                    raise FastPathError(f"structure error {int(st[_ERR])}")
-                pos += used
-                if pos < n:
-                    flush()
-            base += n
-    flush()
-    try:
-        for i, (fut, keys_of_boxes, nb) in enumerate(pending):
-            t = tables[i] if i < len(tables) else fut.result()
-            if t.num_rows != nb:
-                raise FastPathError(f"expected {nb} boxes, parsed {t.num_rows}")
-            if i >= len(tables):
-                tables.append(t)
-            sample_parts.append(keys_of_boxes)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-    if st[_DEPTH] != 0 or st[_INSTR] != 0:
-        raise FastPathError("unbalanced JSON")
-    nkeys = int(st[_NKEYS])
-    raw = keys[: key_len[nkeys]].tobytes() if nkeys else b""
-    sample_keys = []
-    prev = 0
-    for k in range(1, nkeys + 1):
-        end = int(key_len[k])
-        piece = raw[prev:end]
-        sample_keys.append(
-            piece.decode() if b"\\" not in piece else json.loads(b'"' + piece + b'"')
-        )
-        prev = end
-    meta: Any = None
-    if st[_META0] >= 0 and st[_META1] > st[_META0]:
-        with path.open("rb") as f:
-            f.seek(int(st[_META0]))
-            try:
-                meta = json.loads(f.read(int(st[_META1] - st[_META0])))
-            except json.JSONDecodeError as exc:
-                raise FastPathError(f"meta: {exc}") from None
-    boxes = pa.concat_tables(tables) if tables else _empty_csv_table()
-    box_sample = np.concatenate(sample_parts) if sample_parts else np.zeros(0, dtype=np.int64)
-    has_results = nkeys > 0 or _has_empty_results(path)
-    return RawSubmission(meta, has_results, sample_keys, box_sample.astype(np.int64), boxes)
-
-
-def _empty_csv_table() -> pa.Table:
-    fields = [pa.field("sample", pa.int64())]
-    fields += [pa.field(c, pa.float64()) for c in CSV_COLUMNS[1:14]]
-    names = pa.dictionary(pa.int32(), pa.string())
-    fields += [pa.field("detection_name", names), pa.field("attribute_name", names)]
-    return pa.schema(fields).empty_table()
-
-
-def _has_empty_results(path: Path) -> bool:
-    """Whether a submission with no sample key still has a ``results`` mapping (slow, rare)."""
-    raise FastPathError(f"{path}: no sample in results; re-read with json")
+    a = read_submission_arrays(path)
+    box_sample = a.box_sample.astype(np.int64)
+    cols: dict[str, Any] = {"sample": pa.array(box_sample)}
+    for arr, names in ((a.xyz, "tx ty tz"), (a.wlh, "w l h"), (a.quat, "qw qx qy qz"),
+                       (a.vel, "vx vy")):
+        for j, c in enumerate(names.split()):
+            cols[c] = pa.array(np.ascontiguousarray(arr[:, j]), from_pandas=True)
+    cols["score"] = pa.array(np.ascontiguousarray(a.score), from_pandas=True)
+    dictionary = pa.array(a.names, pa.string())
+    for c, codes in (("detection_name", a.name), ("attribute_name", a.attr)):
+        cols[c] = pa.DictionaryArray.from_arrays(pa.array(np.ascontiguousarray(codes)), dictionary)
+    return RawSubmission(a.meta, True, a.sample_keys, box_sample, pa.table(cols))

@@ -23,7 +23,8 @@ from lt3d.errors import InputError
 from lt3d.io.parquet import read_columns
 from lt3d.io.store import Dataset, in_split
 from lt3d.metrics.boxes import EvalBoxes, ego_distance
-from lt3d.metrics.fastjson import FastPathError, RawSubmission, read_submission_columns
+from lt3d.metrics.fastjson import FastPathError, SubmissionArrays, read_submission_arrays
+from lt3d.metrics.kernels import CHECKS, check_predictions
 from lt3d.metrics.presets import EvalPreset
 from lt3d.typing import NDArrayF64, NDArrayI64
 
@@ -292,7 +293,7 @@ def _score(box: dict[str, Any], where: str, path: str) -> float:
 def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Submission:
     """Read and validate a nuScenes detection submission against the split.
 
-    The file is read by the streaming columnar reader (:mod:`lt3d.metrics.fastjson`); files it
+    The file is read by the one-pass columnar reader (:mod:`lt3d.metrics.fastjson`); files it
     cannot vouch for are re-read with Python's json, which also gives the exact error.
 
     Raises:
@@ -304,12 +305,10 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
     """
     path = str(path)
     try:
-        raw = read_submission_columns(path)
-        if raw.meta is None or len(set(raw.sample_keys)) != len(raw.sample_keys):
+        arrays = read_submission_arrays(path)
+        if arrays.meta is None or len(set(arrays.sample_keys)) != len(arrays.sample_keys):
             raise FastPathError("meta or duplicate keys: use the exact reader")
-        handover = [raw]
-        del raw
-        return _from_columns(handover, split, preset, path)
+        return _from_arrays(arrays, split, preset, path)
     except FastPathError:
         pass
     except OSError as exc:
@@ -332,6 +331,8 @@ def _prediction_boxes(
 ) -> EvalBoxes:
     """Predictions as EvalBoxes (concatenation order), their values checked."""
     n = len(sample)
+    sample = np.ascontiguousarray(sample, dtype=np.int64)
+    bad, ego_dist = check_predictions(score, xyz, wlh, quat, vel, sample, split.ego_xyz)
     boxes = EvalBoxes(
         sample=sample,
         order=np.arange(n, dtype=np.int64),
@@ -344,9 +345,9 @@ def _prediction_boxes(
         vel=vel,
         attr=attr,
         num_pts=np.full(n, -1, dtype=np.int64),
-        ego_dist=ego_distance(xyz, split.ego_xyz[sample]) if n else np.zeros(0),
+        ego_dist=ego_dist,
     )
-    _check_values(boxes, split, origin)
+    _check_values(boxes, bad, split, origin)
     return boxes
 
 
@@ -428,49 +429,22 @@ def _check_samples(keys: list[str], split: SplitGT, path: str) -> dict[str, int]
     return index
 
 
-def _codes(
-    col: pa.ChunkedArray, vocab: tuple[str, ...], empty: int | None
-) -> tuple[NDArrayI64, tuple[int, str] | None]:
-    """Codes of a dictionary-encoded string column in ``vocab`` (``empty``: the code of '').
-
-    Returns the codes and, for the first value not in the vocabulary, (row, value).
-    """
+def _name_codes(names: list[str], vocab: tuple[str, ...], empty: int | None) -> NDArrayI64:
+    """Vocabulary code of each interned name (``empty``: the code of ''; -2: not in ``vocab``)."""
     lookup = {v: i for i, v in enumerate(vocab)}
     if empty is not None:
         lookup[""] = empty
-    parts = []
-    offset = 0
-    for chunk in col.chunks:
-        words = chunk.dictionary.to_pylist()
-        table = np.array([lookup.get(w, -2) for w in words] + [-2], dtype=np.int64)
-        idx = chunk.indices.fill_null(len(words)).to_numpy(zero_copy_only=False)
-        codes = table[idx]
-        bad = np.nonzero(codes == -2)[0]
-        if len(bad):
-            i = int(bad[0])
-            return codes, (offset + i, str(chunk[i].as_py()))
-        parts.append(codes)
-        offset += len(chunk)
-    return (np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)), None
+    return np.array([lookup.get(w, -2) for w in names], dtype=np.int64)
 
 
-def _from_columns(
-    raw: RawSubmission | list[RawSubmission], split: SplitGT, preset: EvalPreset, path: str
+def _from_arrays(
+    a: SubmissionArrays, split: SplitGT, preset: EvalPreset, path: str
 ) -> Submission:
-    """Columns -> boxes.
-
-    Pass ``[raw]`` to hand over the only reference: the Arrow columns are then released one by
-    one as they are converted, which bounds the peak memory.
-    """
-    if isinstance(raw, list):
-        holder = raw.pop()
-        raw = RawSubmission(holder.meta, holder.has_results, holder.sample_keys,
-                            holder.box_sample, holder.boxes)
-        del holder
-    index = _check_samples(raw.sample_keys, split, path)
-    keys = raw.sample_keys
-    n = raw.boxes.num_rows
-    per_sample = np.bincount(raw.box_sample, minlength=len(keys)) if n else np.zeros(len(keys))
+    """The fast reader's arrays -> validated boxes (no Python object per box)."""
+    index = _check_samples(a.sample_keys, split, path)
+    keys = a.sample_keys
+    n = len(a)
+    per_sample = np.bincount(a.box_sample, minlength=len(keys)) if n else np.zeros(len(keys))
     over = np.nonzero(per_sample > preset.max_boxes_per_sample)[0]
     if len(over):
         raise InputError(
@@ -481,64 +455,38 @@ def _from_columns(
             field="results",
         )
     starts = np.concatenate([[0], np.cumsum(per_sample)[:-1]]).astype(np.int64)
-    iis = np.arange(n, dtype=np.int64) - starts[raw.box_sample]
+    iis = np.arange(n, dtype=np.int64) - starts[a.box_sample]
 
     def where(i: int) -> str:
-        return f"{keys[int(raw.box_sample[i])]}[{int(iis[i])}]"
+        return f"{keys[int(a.box_sample[i])]}[{int(iis[i])}]"
 
-    t = raw.boxes
-    object.__setattr__(raw, "boxes", None)  # our copy of the reference goes with ``t``
-
-    def cols(*names: str) -> NDArrayF64:
-        nonlocal t
-        out = np.empty((n, len(names)))
-        for j, c in enumerate(names):
-            offset = 0
-            for chunk in t.column(c).chunks:
-                m = len(chunk)
-                out[offset : offset + m, j] = chunk.to_numpy(zero_copy_only=False)
-                offset += m
-        t = t.drop_columns(list(names))  # free the converted Arrow buffers
-        return out
-
-    arrays = {
-        "translation": cols("tx", "ty", "tz"),
-        "size": cols("w", "l", "h"),
-        "rotation": cols("qw", "qx", "qy", "qz"),
-        "velocity": cols("vx", "vy"),
-    }
-    cls, bad_name = _codes(t.column("detection_name"), preset.class_names, empty=None)
-    if bad_name is not None:
+    cls = _name_codes(a.names, preset.class_names, None)[a.name]
+    bad = np.flatnonzero(cls == -2)
+    if len(bad):
+        i = int(bad[0])
         raise InputError(
-            f"unknown detection_name {bad_name[1]!r}; expected one of {list(preset.class_names)}",
+            f"unknown detection_name {a.names[int(a.name[i])]!r}; expected one of "
+            f"{list(preset.class_names)}",
             file=path,
-            record=where(bad_name[0]),
+            record=where(i),
             field="detection_name",
         )
-    attr, bad_attr = _codes(t.column("attribute_name"), preset.attributes, empty=-1)
-    if bad_attr is not None:
+    attr = _name_codes(a.names, preset.attributes, -1)[a.attr]
+    bad = np.flatnonzero(attr == -2)
+    if len(bad):
+        i = int(bad[0])
         raise InputError(
-            f"unknown attribute_name {bad_attr[1]!r}; expected '' or one of "
+            f"unknown attribute_name {a.names[int(a.attr[i])]!r}; expected '' or one of "
             f"{list(preset.attributes)}",
             file=path,
-            record=where(bad_attr[0]),
+            record=where(i),
             field="attribute_name",
         )
-    score_col = t.column("score")
-    if score_col.null_count:
-        raise FastPathError("missing scores: the exact reader applies the devkit's default")
-    score = score_col.to_numpy().astype(np.float64)
-    sample = (
-        np.array([index[k] for k in keys], dtype=np.int64)[raw.box_sample]
-        if n
-        else (np.zeros(0, dtype=np.int64))
-    )
-    xyz = arrays["translation"]
+    sample = np.array([index[k] for k in keys], dtype=np.int64)[a.box_sample]
     boxes = _prediction_boxes(
-        sample, iis, cls, score, xyz, arrays["size"], arrays["rotation"], arrays["velocity"],
-        attr, split, path,
+        sample, iis, cls, a.score, a.xyz, a.wlh, a.quat, a.vel, attr, split, path
     )
-    meta = raw.meta if isinstance(raw.meta, dict) else {"meta": raw.meta}
+    meta = a.meta if isinstance(a.meta, dict) else {"meta": a.meta}
     return Submission(meta=meta, boxes=boxes, sample_order=[index[k] for k in keys])
 
 
@@ -639,20 +587,24 @@ def _load_slow(path: str, split: SplitGT, preset: EvalPreset) -> Submission:
     return Submission(meta=meta, boxes=boxes_, sample_order=order)
 
 
-def _check_values(b: EvalBoxes, split: SplitGT, path: str) -> None:
-    def fail(mask: Any, field: str, message: str) -> None:
-        if mask.any():
-            i = int(np.nonzero(mask)[0][0])
-            token = split.sample_tokens[int(b.sample[i])]
-            raise InputError(
-                message, file=path, record=f"{token}[{int(b.index_in_sample[i])}]", field=field
-            )
+_CHECK_ERRORS = {
+    "score": ("detection_score", "expected a finite score, got NaN or inf"),
+    "translation": ("translation", "expected finite numbers, got NaN/inf"),
+    "size": ("size", "expected finite numbers, got NaN/inf"),
+    "size_positive": ("size", "expected positive sizes"),
+    "rotation": ("rotation", "expected finite numbers, got NaN/inf"),
+    "rotation_norm": ("rotation", "expected a non-zero quaternion, got norm 0"),
+    "velocity": ("velocity", "expected finite numbers or NaN, got inf"),
+}
 
-    fail(~np.isfinite(b.score), "detection_score", "expected a finite score, got NaN or inf")
-    fail(~np.isfinite(b.xyz).all(axis=1), "translation", "expected finite numbers, got NaN/inf")
-    fail(~np.isfinite(b.wlh).all(axis=1), "size", "expected finite numbers, got NaN/inf")
-    fail((b.wlh <= 0).any(axis=1), "size", "expected positive sizes")
-    fail(~np.isfinite(b.quat).all(axis=1), "rotation", "expected finite numbers, got NaN/inf")
-    norm = np.sqrt((b.quat * b.quat).sum(axis=1))
-    fail(norm == 0, "rotation", "expected a non-zero quaternion, got norm 0")
-    fail(np.isinf(b.vel).any(axis=1), "velocity", "expected finite numbers or NaN, got inf")
+
+def _check_values(b: EvalBoxes, bad: NDArrayI64, split: SplitGT, path: str) -> None:
+    """Raise for the first failed check of :data:`~lt3d.metrics.kernels.CHECKS` (in order)."""
+    for check, first in zip(CHECKS, bad.tolist(), strict=True):
+        if first >= 0:
+            field, message = _CHECK_ERRORS[check]
+            token = split.sample_tokens[int(b.sample[first])]
+            raise InputError(
+                message, file=path, record=f"{token}[{int(b.index_in_sample[first])}]",
+                field=field,
+            )
