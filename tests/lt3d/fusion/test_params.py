@@ -11,7 +11,7 @@ from lt3d.fusion.late_fusion import bayes_fuse, score_logit, sigmoid
 
 def test_shipped_presets() -> None:
     assert set(available_presets()) == {
-        "mmlf", "mmlf-reference", "mmf", "agreement-only", "lidar-only", "mmlf-3d"}
+        "mmlf", "mmlf-reference", "mmf", "agreement-only", "lidar-only", "mmlf-3d", "mmf-av2"}
     paper = load_preset("mmlf")
     assert (paper.w, paper.iou_threshold, paper.calibration) == (0.4, 0.5, "temperature")
     assert paper.class_value("tau_2d", "child") == 1.0
@@ -29,7 +29,7 @@ def test_shipped_presets() -> None:
     assert not {"car", "adult", "traffic_cone", "barrier"} & set(mmf.mmf_classes)
     for name in available_presets():
         assert load_preset(name).description and load_preset(name).provenance
-    assert len({load_preset(n).config_hash() for n in available_presets()}) == 6
+    assert len({load_preset(n).config_hash() for n in available_presets()}) == 7
 
 
 def test_overrides() -> None:
