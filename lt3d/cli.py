@@ -9,10 +9,11 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.logging import RichHandler
 from rich.table import Table
 
+from lt3d.cliutil import StoreOpt, console, err_console
+from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
 
 app = typer.Typer(
@@ -64,13 +65,7 @@ def _mount_pipeline() -> None:
 
 _mount_pipeline()
 
-console = Console()
-err_console = Console(stderr=True)
 
-StoreOpt = Annotated[
-    Path | None,
-    typer.Option("--store", help="Store root (default: $LT3D_STORE, else ./data)."),
-]
 
 
 def configure_environment() -> None:
@@ -92,9 +87,6 @@ def _main() -> None:
     configure_environment()
 
 
-def _fail(exc: Exception) -> typer.Exit:
-    err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-    return typer.Exit(code=2)
 
 
 @app.command()

@@ -12,9 +12,10 @@ from typing import Annotated
 
 import typer
 from rich import box
-from rich.console import Console
 from rich.table import Table
 
+from lt3d.cliutil import StoreOpt, console
+from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
 
 app = typer.Typer(
@@ -23,18 +24,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-console = Console()
-err_console = Console(stderr=True)
-
-StoreOpt = Annotated[
-    Path | None,
-    typer.Option("--store", help="Store root (default: $LT3D_STORE, else ./data)."),
-]
 
 
-def _fail(exc: Exception) -> typer.Exit:
-    err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True, markup=True)
-    return typer.Exit(code=2)
+
 
 
 def _say(text: str) -> None:

@@ -17,28 +17,20 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from lt3d.cliutil import StoreOpt, console, err_console
+from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
 
 app = typer.Typer(help="Benchmark runs.", no_args_is_help=True, pretty_exceptions_enable=False)
 runs_app = typer.Typer(help="The run registry: list, show and compare benchmark runs.",
                        no_args_is_help=True, pretty_exceptions_enable=False)
-console = Console()
-err_console = Console(stderr=True)
 
-StoreOpt = Annotated[
-    Path | None,
-    typer.Option("--store", help="Store root (default: $LT3D_STORE, else ./data)."),
-]
 HEADLINE = ("All", "Many", "Medium", "Few", "mAP_H LCA1", "mAP_H LCA2", "NDS")
 
 
-def _fail(exc: Exception) -> typer.Exit:
-    err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-    return typer.Exit(code=2)
 
 
 def _fmt(v: Any, digits: int = 3) -> str:
