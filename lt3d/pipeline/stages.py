@@ -43,7 +43,7 @@ log = logging.getLogger(__name__)
 
 #: Bumped when a stage's output for the same inputs changes.
 STAGE_VERSIONS = {"ingest": 1, "detect": 1, "calibrate": 1, "fuse": 1, "evaluate": 1,
-                  "ablate": 1, "report": 1}
+                  "ablate": 2, "report": 2}
 
 
 @dataclass(frozen=True)
@@ -495,6 +495,7 @@ def ablate(step: Step, upstream: Upstream, store: Store) -> StageResult:
     evaluated split itself, as the paper's ablation is.
     """
     from lt3d.fusion.ablate import ablate as run_ablation
+    from lt3d.fusion.ablate import matching_grid
 
     t0 = time.perf_counter()
     p = step.params
@@ -503,17 +504,24 @@ def ablate(step: Step, upstream: Upstream, store: Store) -> StageResult:
               "grid": _hash(p.get("grid") or {}), "version": STAGE_VERSIONS["ablate"]}
     key = f"ablation-{_hash(inputs)}"
     path = store.root / "ablation" / f"{key}.json"
+    grid_path = path.with_name(f"{key}-grid.json")
     status = "cached"
-    if not path.is_file():
+    if not (path.is_file() and grid_path.is_file()):
         status = "computed"
-        rows = run_ablation(upstream["dataset"].ref["dataset"], str(p["split"]), keys["lidar"],
-                            keys["camera_2d"], keys["camera_3d"], store,
-                            train_split=str(p["train_split"]), grid=p.get("grid") or None)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:6]}")
-        tmp.write_text(json.dumps([r.as_dict() for r in rows], indent=2) + "\n")
-        os.replace(tmp, path)
-    return _result(step, store, p, key, status, t0, inputs, {"path": str(path)})
+        ds = upstream["dataset"].ref["dataset"]
+        rows = run_ablation(ds, str(p["split"]), keys["lidar"], keys["camera_2d"],
+                            keys["camera_3d"], store, train_split=str(p["train_split"]),
+                            grid=p.get("grid") or None)
+        cells = matching_grid(ds, str(p["split"]), keys["lidar"], keys["camera_2d"],
+                              keys["camera_3d"], store)
+        # the grid first: the rows file is what marks the artifact complete
+        for target, doc in ((grid_path, cells), (path, rows)):
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:6]}")
+            tmp.write_text(json.dumps([r.as_dict() for r in doc], indent=2) + "\n")
+            os.replace(tmp, target)
+    return _result(step, store, p, key, status, t0, inputs,
+                   {"path": str(path), "grid": str(grid_path)})
 
 
 # -- report ----------------------------------------------------------------------------------

@@ -563,7 +563,25 @@ def _ablation_section(r: _Run) -> list[Block]:
                             "mAP in percent, as the method table.", "ablation"))
         blocks.append(Image("ablation", plots.ablation_bars(
             [n for n, _ in rows], METHOD_COLUMNS, [v for _, v in rows]), "ablation rows"))
+    grid = path.with_name(f"{path.stem}-grid.json")
+    if path.is_file() and grid.is_file():
+        blocks.append(Text(
+            "The camera detector x matching grid (the paper's 2D vs 3D camera detectors, "
+            "image-plane vs 3D matching), All / Many / Medium / Few mAP (LCA 0)."))
+        blocks.append(Table(("camera detector", "matching", "method", "All", "Many", "Medium",
+                             "Few"), _read_grid(grid), "mAP in percent.", "matching-grid"))
     return blocks
+
+
+def _read_grid(path: Path) -> tuple[tuple[str, ...], ...]:
+    try:
+        doc = json.loads(path.read_text())
+        return tuple((str(c["detector"]), str(c["matching"]), str(c["method"]),
+                      *(pct(float(c[k])) for k in ("all", "many", "medium", "few")))
+                     for c in doc)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"expected the cells of the matching grid ({exc})", file=str(path)
+                         ) from None
 
 
 def _gallery_section(r: _Run, max_examples: int) -> list[Block]:

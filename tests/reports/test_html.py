@@ -180,17 +180,26 @@ def test_ablation_file_is_shown(world: dict[str, Any], tmp_path: Path) -> None:
              "medium": 0.4, "few": 0.3, "map_h_lca1": 0.55, "map_h_lca2": 0.56, "nds": 0.5}
             for i, n in enumerate(("LiDAR only", "+ MMF", "+ MMLF", "+ calibration",
                                    "+ probabilistic fusion"))]
+    cells = [{"detector": d, "matching": m, "method": "x", "all": 0.25, "many": 0.5,
+              "medium": 0.125, "few": 0.0625}
+             for d in ("2D", "3D") for m in ("image-plane IoU", "3D centre distance")]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rows))
     try:
+        without_grid = write_report(world["store"], world["run_id"], tmp_path / "r0")
+        path.with_name(f"{path.stem}-grid.json").write_text(json.dumps(cells))
         paths = write_report(world["store"], world["run_id"], tmp_path / "r")
     finally:
         shutil.rmtree(path.parent)
+    assert "matching-grid" not in _parse(without_grid.html.read_text()).tables
     p = _parse(paths.html.read_text())
     table = p.tables["ablation"]
     assert [r[0] for r in table[1:]] == [r["name"] for r in rows]
     assert table[5][1] == "54.0"  # 100 * (0.5 + 4 / 100)
     assert NO_ABLATION not in p.sections["ablation"]["text"]
+    grid = p.tables["matching-grid"]
+    assert [tuple(r[:2]) for r in grid[1:]] == [(c["detector"], c["matching"]) for c in cells]
+    assert grid[1][3:] == ["25.0", "50.0", "12.5", "6.2"]
 
 
 def test_running_run_without_breakdowns(world: dict[str, Any], tmp_path: Path) -> None:
