@@ -18,9 +18,10 @@ Results = Mapping[str, StageResult]
 
 
 @task(name="stage", cache_policy=NO_CACHE, task_run_name="{step.slot}")
-def stage_task(step: Step, upstream: Results, store: str) -> StageResult:
+def stage_task(step: Step, upstream: Results, store: str, fanned_out: bool = False
+               ) -> StageResult:
     """Run one step; log its status and reason."""
-    result = run_step(step, upstream, Store(store))
+    result = run_step(step, upstream, Store(store), fanned_out=fanned_out)
     get_run_logger().info(
         "%s: %s in %.2f s (%s)", step.slot, result.status, result.seconds, result.reason
     )
@@ -47,6 +48,7 @@ def run_steps(
     for step in steps:
         t0 = time.perf_counter()
         up = {role: {**upstream, **done}[slot] for role, slot in step.needs.items()}
+        scenes: list[str] = []
         if fan_out and step.stage in SCENE_STAGES:
             scenes = scenes_task(step, up, store)
             if scenes:
@@ -54,9 +56,9 @@ def run_steps(
                 wait(futures)
                 for f in futures:
                     f.result()
-                step = Step(step.stage, step.slot, step.needs, {**step.params, "_fanned_out": True})
         result = stage_task(
-            step, {s: r for s, r in {**upstream, **done}.items() if s in step.needs.values()}, store
+            step, {s: r for s, r in {**upstream, **done}.items() if s in step.needs.values()},
+            store, fanned_out=bool(scenes),
         )
         done[step.slot] = replace(result, seconds=time.perf_counter() - t0)  # with the scenes
     return done

@@ -45,8 +45,6 @@ with ``x2`` one ulp off: ``[x, y, w, h]`` cannot represent every such box exactl
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeGuard
@@ -58,7 +56,7 @@ import pyarrow.compute as pc
 from lt3d.detections.lookup import camera_images, check_taxonomy, dataset_samples, image_key
 from lt3d.detections.tables import Detections2D, Detections3D, DetectionValueError, positions_within
 from lt3d.errors import InputError
-from lt3d.io.store import Dataset
+from lt3d.io.store import Dataset, write_bytes_atomic
 from lt3d.metrics.fastjson import FastPathError, RawSubmission, read_submission_columns
 from lt3d.taxonomy import load_taxonomy
 from lt3d.typing import NDArrayF64, NDArrayI64
@@ -128,15 +126,6 @@ def _load_json(path: Path, what: str) -> Any:
         ) from None
 
 
-def _write_atomic(path: Path, data: bytes) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
 
 
 def _split_sample_positions(dataset: Dataset, split: str, tokens: Any) -> tuple[Any, Any, Any]:
@@ -531,7 +520,7 @@ def write_nusc(
     samples = dataset_samples(dataset, split)
     tokens = samples.filter(samples.column("in_split")).column("sample_token").to_pylist()
     data = nusc_bytes(dets, tokens, meta if meta is not None else default_meta("lidar"))
-    return _write_atomic(Path(path), data)
+    return write_bytes_atomic(Path(path), data)
 
 
 # -- categories and image lists ------------------------------------------------------------------
@@ -927,7 +916,7 @@ def write_coco(
         )
     )
     cats = dict(categories) if categories is not None else default_categories(dets.taxonomy)
-    return _write_atomic(Path(path), coco_bytes(dets, file_paths, cats))
+    return write_bytes_atomic(Path(path), coco_bytes(dets, file_paths, cats))
 
 
 def canonical_order(dets: Detections3D | Detections2D, samples: pa.Table) -> NDArrayI64:

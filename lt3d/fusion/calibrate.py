@@ -40,10 +40,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import time
 import tomllib
-import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
@@ -62,7 +60,7 @@ from lt3d.fusion import api
 from lt3d.fusion.api import fuse
 from lt3d.fusion.params import FusionParams, resolve_params
 from lt3d.io.parquet import read_columns
-from lt3d.io.store import Dataset, Store, in_split
+from lt3d.io.store import Dataset, Store, in_split, write_json_atomic
 from lt3d.metrics.boxes import EvalBoxes
 from lt3d.metrics.curves import MetricData, calc_ap, metric_data
 from lt3d.metrics.evaluate import EvalResult, evaluate_boxes, filter_boxes, tp_errors
@@ -195,11 +193,6 @@ def load_calibration(key: str, store: Store | str | Path | None = None) -> Calib
     return CalibrationResult(str(doc["key"]), path, "cached", doc)
 
 
-def _write_atomic(path: Path, doc: Mapping[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
 
 
 @dataclass(frozen=True)
@@ -708,24 +701,31 @@ def _tune_linear(
 
 def calibration_key(
     method: str,
-    inputs: FusionInputs,
+    dataset: Dataset,
+    split: str,
+    lidar_entry: CacheEntry,
+    camera_entry: CacheEntry | None,
+    preset: EvalPreset,
     train_split: str,
     grid: Mapping[str, Any],
     params: Mapping[str, Any] | None = None,
 ) -> tuple[str, dict[str, Any]]:
-    """The artifact key and the facts it hashes (``params``: the fixed overrides, if any)."""
+    """The artifact key and the facts it hashes (``params``: the fixed overrides, if any).
+
+    Only manifests and presets go in: a cached calibration is found without reading any table.
+    """
     base = resolve_params(method, params)
-    p = inputs.preset
+    p = preset
     facts = {
         "calibration_version": CALIBRATION_VERSION,
         "method": method,
         "fusion_preset": {"name": base.name, "version": base.version,
                           "config_hash": base.config_hash()},
-        "dataset": {"name": inputs.dataset.name, "fingerprint": inputs.dataset.fingerprint},
-        "split": inputs.split,
+        "dataset": {"name": dataset.name, "fingerprint": dataset.fingerprint},
+        "split": split,
         "train_split": train_split,
-        "lidar": inputs.lidar_entry.key,
-        "camera": inputs.camera_entry.key if inputs.camera_entry else None,
+        "lidar": lidar_entry.key,
+        "camera": camera_entry.key if camera_entry else None,
         "grid": dict(grid),
         "eval_preset": {"name": p.name, "version": p.version, "config_hash": p.config_hash()},
     }
@@ -783,20 +783,33 @@ def calibrate(
     g = _check_grid(base.calibration, grid if grid is not None else default_grid(
         base.calibration))
     st = store if isinstance(store, Store) else Store(store)
-    if inputs is None:
-        inputs = load_inputs(dataset, split, lidar_key, camera_key, st)
-    if inputs.camera_entry is None or inputs.camera_entry.table != "detections_2d":
+    if inputs is not None:
+        ds, lidar_entry, cam_entry = inputs.dataset, inputs.lidar_entry, inputs.camera_entry
+        eval_preset = inputs.preset
+    else:  # the manifests only, until the key is known not to be cached
+        ds = st.open_dataset(dataset)
+        cache = DetectionCache(st)
+        lidar_entry = cache.get(lidar_key)
+        if lidar_entry.table != "detections_3d":
+            raise InputError(f"expected LiDAR 3D detections, got {lidar_entry.table}",
+                             record=lidar_key, field="lidar")
+        cam_entry = cache.get(camera_key) if camera_key else None
+        eval_preset = load_eval_preset("lt3d")
+    if cam_entry is None or cam_entry.table != "detections_2d":
         raise InputError("expected a 2D detections entry to calibrate with", record=camera_key,
                          field="camera")
     if load_eval_preset("lt3d").taxonomy != base.taxonomy:
         raise InputError(f"expected the fusion taxonomy {base.taxonomy} to be evaluated",
                          field="taxonomy")
-    key, facts = calibration_key(method, inputs, train_split, g, overrides)
+    key, facts = calibration_key(method, ds, split, lidar_entry, cam_entry, eval_preset,
+                                 train_split, g, overrides)
     path = _calibration_dir(st) / f"{key}.json"
     if path.is_file():
         found = load_calibration(str(path), st)
         log.info("%s: cached", key)
         return CalibrationResult(key, path, "cached", found.artifact)
+    if inputs is None:
+        inputs = load_inputs(dataset, split, lidar_key, camera_key, st)
     # The full fusion first: it validates the inputs (``fuse``'s errors) before any shortcut.
     prepared: tuple[pa.Table, api.LateData] | None = None
     if inputs.camera is not None:
@@ -842,7 +855,7 @@ def calibrate(
         "lt3d_version": lt3d.__version__,
         "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    _write_atomic(path, doc)
+    write_json_atomic(path, doc)
     log.info("%s: computed (All mAP %.4f -> %.4f, %d candidates, %.1f s)", key, before["All"],
              after["All"], scorer.candidates, doc["runtime_s"])
     return CalibrationResult(key, path, "computed", doc)

@@ -153,8 +153,27 @@ class Store:
                 shutil.rmtree(staging, ignore_errors=True)
 
 
+def write_bytes_atomic(path: Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file beside it (created folders too).
+
+    Readers see the old file or the new one, never a part; the temporary file is removed when
+    the write fails.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_json_atomic(path: Path, doc: Any) -> Path:
+    """Write ``doc`` as JSON (sorted keys, indent 2: the same content gives the same bytes)."""
+    return write_bytes_atomic(path, (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
+
+
 def write_manifest(path: Path, manifest: dict[str, Any]) -> None:
-    """Write ``_manifest.json`` (sorted keys, so the same content gives the same bytes)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    """Write ``_manifest.json`` atomically (:func:`write_json_atomic`)."""
+    write_json_atomic(path, manifest)

@@ -228,14 +228,14 @@ def run_steps(run: BenchmarkRun, steps: Sequence[Step], *,
     for stage, group in group_by_stage(steps):
         for step in group:
             t0 = time.perf_counter()
+            scenes: list[str] = []
             if scene_map is not None and step.stage in SCENE_STAGES:
                 list_scenes, one_scene = SCENE_STAGES[step.stage]
                 up = {role: run.results[slot] for role, slot in step.needs.items()}
                 scenes = list_scenes(step, up, run.store)
                 if scenes:
                     list(scene_map(_SceneCall(one_scene, step, up, run.store), scenes))
-                    step = replace(step, params={**step.params, "_fanned_out": True})
-            result = run_step(step, run.results, run.store)
+            result = run_step(step, run.results, run.store, fanned_out=bool(scenes))
             result = replace(result, seconds=time.perf_counter() - t0)  # with the scenes' time
             run.record(result)
             if on_result is not None:

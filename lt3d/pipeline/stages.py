@@ -27,7 +27,7 @@ import shutil
 import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,7 @@ import lt3d
 from lt3d.detections.cache import DetectionCache, canonical_json
 from lt3d.errors import InputError, LT3DError
 from lt3d.io.schemas import SCHEMA_VERSION
-from lt3d.io.store import Store, write_manifest
+from lt3d.io.store import Store, write_json_atomic, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -118,11 +118,6 @@ def _hash(value: Any) -> str:
     return hashlib.sha256(canonical_json(value).encode()).hexdigest()[:16]
 
 
-def _atomic_json(path: Path, doc: Mapping[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
 
 
 # -- slots: why a stage ran ------------------------------------------------------------------
@@ -156,7 +151,7 @@ def explain(store: Store, config: str, slot: str, key: str, inputs: Mapping[str,
 
 def remember(store: Store, config: str, result: StageResult) -> None:
     """Record a slot's latest key inputs (for :func:`explain` next time)."""
-    _atomic_json(_slot_path(store, config, result.slot),
+    write_json_atomic(_slot_path(store, config, result.slot),
                  {"key": result.key, "inputs": dict(result.inputs)})
 
 
@@ -234,7 +229,7 @@ def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
                               check_files=bool(source.get("check_files")))
     fingerprint = store.open_dataset(name).fingerprint
     del res
-    _atomic_json(record, {"key": key, "inputs": inputs, "fingerprint": fingerprint,
+    write_json_atomic(record, {"key": key, "inputs": inputs, "fingerprint": fingerprint,
                           "dataset": name, "lt3d_version": lt3d.__version__})
     return _result(step, store, p, key, "computed", t0, inputs,
                    {"dataset": name, "fingerprint": fingerprint})
@@ -281,7 +276,7 @@ def ingest_scene(step: Step, upstream: Upstream, scene: str, store: Store) -> st
         raise InputError(f"expected a scene of the synthetic source, got {scene!r}",
                          field="scene")
     result = write_scene(job)
-    _atomic_json(_synth_partial(store, key) / "_scenes" / f"{scene}.json", result)
+    write_json_atomic(_synth_partial(store, key) / "_scenes" / f"{scene}.json", result)
     return scene
 
 
@@ -352,9 +347,7 @@ def detect(step: Step, upstream: Upstream, store: Store) -> StageResult:
         entry = cache.run(spec, ds, split, _counting(step.slot, len(todo), compute), notes=notes)
     inputs = {"detector": p["name"], "config": str(entry.manifest["config_hash"])[:16],
               "dataset": ds.fingerprint[:16], "split": p["split"]}
-    status = "computed" if entry.status.startswith("resumed") and p.get("_fanned_out") else (
-        entry.status)
-    return _result(step, store, p, entry.key, status, t0, inputs,
+    return _result(step, store, p, entry.key, entry.status, t0, inputs,
                    {"table": entry.table, "rows": entry.rows})
 
 
@@ -420,9 +413,7 @@ def fuse(step: Step, upstream: Upstream, store: Store) -> StageResult:
     inputs = {"method": p["method"], "params": _hash(p.get("params") or {}),
               "lidar": args["lidar_key"], "camera": args["camera_key"],
               "calibration": args["calibration"]}
-    status = "computed" if entry.status.startswith("resumed") and p.get("_fanned_out") else (
-        entry.status)
-    return _result(step, store, p, entry.key, status, t0, inputs, {"rows": entry.rows})
+    return _result(step, store, p, entry.key, entry.status, t0, inputs, {"rows": entry.rows})
 
 
 # -- evaluate --------------------------------------------------------------------------------
@@ -515,11 +506,8 @@ def ablate(step: Step, upstream: Upstream, store: Store) -> StageResult:
         cells = matching_grid(ds, str(p["split"]), keys["lidar"], keys["camera_2d"],
                               keys["camera_3d"], store)
         # the grid first: the rows file is what marks the artifact complete
-        for target, doc in ((grid_path, cells), (path, rows)):
-            target.parent.mkdir(parents=True, exist_ok=True)
-            tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:6]}")
-            tmp.write_text(json.dumps([r.as_dict() for r in doc], indent=2) + "\n")
-            os.replace(tmp, target)
+        write_json_atomic(grid_path, [c.as_dict() for c in cells])
+        write_json_atomic(path, [r.as_dict() for r in rows])
     return _result(step, store, p, key, status, t0, inputs,
                    {"path": str(path), "grid": str(grid_path)})
 
@@ -589,9 +577,17 @@ SCENE_STAGES: dict[str, tuple[Callable[[Step, Upstream, Store], list[str]],
 }
 
 
-def run_step(step: Step, upstream: Upstream, store: Store) -> StageResult:
-    """Run one step (its stage function) with the results of the slots it needs."""
+def run_step(step: Step, upstream: Upstream, store: Store, *,
+             fanned_out: bool = False) -> StageResult:
+    """Run one step (its stage function) with the results of the slots it needs.
+
+    ``fanned_out``: the runner has just computed the step's scenes elsewhere (``SCENE_STAGES``),
+    so an entry the stage finds fully staged was computed by this run, not resumed.
+    """
     fn = STAGES.get(step.stage)
     if fn is None:
         raise LT3DError(f"unknown stage {step.stage!r}; expected one of {sorted(STAGES)}")
-    return fn(step, {role: upstream[slot] for role, slot in step.needs.items()}, store)
+    result = fn(step, {role: upstream[slot] for role, slot in step.needs.items()}, store)
+    if fanned_out and result.status.startswith("resumed"):
+        result = replace(result, status="computed")
+    return result
