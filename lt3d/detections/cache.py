@@ -18,8 +18,16 @@ computed, writes the manifest there last, then renames the folder to ``<key>``: 
 visible complete or not at all. A run that dies keeps its finished scenes in the staging area;
 the next run with the same key reuses them and computes only the missing scenes (status
 ``resumed (k of n scenes reused)``). A run whose key is committed computes nothing (``cached``).
-Concurrent runs of one key are not coordinated (both compute), but a committed entry is never
-replaced: the later run finds it and returns it.
+
+One writer per key. A run holds the key's lock (:mod:`lt3d.io.locks`) while it computes and
+commits; a second process asking for the same key waits, then finds the entry committed and
+reads it. Scenes computed by fanned-out tasks (:meth:`DetectionCache.stage_scene`) hold the key's
+lock shared and their scene's lock exclusive, so tasks of one run work in parallel while two runs
+never write one scene file.
+
+Integrity. The committed folder carries its file record (:mod:`lt3d.io.integrity`); a cache hit
+checks the file set and sizes (and the SHA-256 of any file whose size or time changed). A damaged
+entry is reported with its key, moved aside and recomputed.
 
 Rows of each scene are in canonical order (sample-table order, then channel for 2D, then
 ``detection_index``), so the same detections give the same bytes whatever order the detector
@@ -56,9 +64,10 @@ from lt3d.detections.lookup import (
 )
 from lt3d.detections.tables import Detections2D, Detections3D
 from lt3d.errors import InputError, LT3DError, SchemaError, UnknownName
+from lt3d.io.integrity import record_files, verify
 from lt3d.io.parquet import read_table, write_table
 from lt3d.io.schemas import SCHEMA_VERSION, schema_of
-from lt3d.io.store import Dataset, Store, file_digest, write_manifest
+from lt3d.io.store import Dataset, Store, commit_dir, file_digest, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -245,6 +254,7 @@ class DetectionCache:
         compute_scene: ComputeScene,
         *,
         notes: Mapping[str, Any] | None = None,
+        force: bool = False,
     ) -> CacheEntry:
         """Return the entry of ``spec`` on the split, computing only what is not stored.
 
@@ -258,6 +268,7 @@ class DetectionCache:
                 classes are names of the spec's taxonomy.
             notes: extra facts recorded in the manifest, not part of the key (e.g. a source
                 path).
+            force: recompute the entry even when it is committed (and intact).
 
         Returns:
             The committed entry; ``status`` says whether it was ``computed``, ``cached`` or
@@ -274,9 +285,51 @@ class DetectionCache:
         inputs = spec.key_inputs(dataset, split)
         key = key_of(spec.name, inputs)
         final = self.root / key
-        if (final / MANIFEST).is_file():
-            log.info("%s: cached", key)
-            return CacheEntry(key, final, "cached", _read_manifest(final))
+        if not force:
+            hit = self._hit(key)
+            if hit is not None:
+                return hit
+        with self.store.lock("detections", key):
+            if force:
+                self._discard(key, "recomputing (--force)")
+            hit = self._hit(key)
+            if hit is not None:  # committed by another run while this one waited
+                return hit
+            return self._run_locked(spec, dataset, split, compute_scene, inputs, key, final,
+                                    notes)
+
+    def _hit(self, key: str) -> CacheEntry | None:
+        """The committed entry of ``key`` when it is intact; a damaged one is moved aside."""
+        final = self.root / key
+        if not (final / MANIFEST).is_file():
+            return None
+        problems = verify(final)
+        if not problems:
+            try:
+                manifest = _read_manifest(final)
+            except SchemaError as exc:
+                problems = [str(exc)]
+            else:
+                log.info("%s: cached", key)
+                return CacheEntry(key, final, "cached", manifest)
+        with self.store.lock("detections", key):
+            if final.exists() and verify(final) == problems:
+                self._discard(key, f"damaged ({'; '.join(problems[:3])}); recomputing")
+        return None
+
+    def _discard(self, key: str, why: str) -> None:
+        """Move a committed entry aside and delete it (the caller holds the key's lock)."""
+        final = self.root / key
+        if not final.exists():
+            return
+        log.warning("detections %s: %s", key, why)
+        trash = self.root / f".trash-{key}-{uuid.uuid4().hex[:8]}"
+        os.replace(final, trash)
+        shutil.rmtree(trash, ignore_errors=True)
+
+    def _run_locked(self, spec: DetectorSpec, dataset: Dataset, split: str,
+                    compute_scene: ComputeScene, inputs: dict[str, Any], key: str, final: Path,
+                    notes: Mapping[str, Any] | None) -> CacheEntry:
         scenes = split_scenes(dataset, split)
         for scene in scenes:
             if not _TOKEN_RE.match(scene):
@@ -331,9 +384,7 @@ class DetectionCache:
         }
         write_manifest(staging / MANIFEST, manifest)
         (staging / _INPUTS).unlink(missing_ok=True)
-        if not self._commit(staging, final):
-            log.info("%s: committed meanwhile by another run; using it", key)
-            return CacheEntry(key, final, "cached", _read_manifest(final))
+        self._commit(staging, final)
         log.info("%s: %s (%d detections, %d scenes)", key, status, manifest["rows"], len(scenes))
         return CacheEntry(key, final, status, manifest)
 
@@ -344,7 +395,7 @@ class DetectionCache:
         """
         inputs = spec.key_inputs(dataset, split)
         key = key_of(spec.name, inputs)
-        if (self.root / key / MANIFEST).is_file():
+        if self._hit(key) is not None:
             return []
         staging = self.root / f"{key}{_PARTIAL}"
         same = staging.is_dir() and _staged_inputs(staging) == _inputs_text(inputs)
@@ -368,44 +419,37 @@ class DetectionCache:
         if scene not in split_scenes(dataset, split):
             raise InputError(f"expected a scene of split {split!r}", record=scene,
                              field="scene_token")
-        staging = self._stage(key, inputs)
-        path = staging / f"scene={scene}/part.parquet"
-        if _read_staged(path, spec.table, scene) is not None:
-            return
-        table = _SceneChecker(spec, dataset).check(compute_scene(scene), scene)
-        write_table(table, path, spec.table)
+        with self.store.lock("detections", key, shared=True), \
+                self.store.lock("detections", f"{key}.scene={scene}"):
+            if (self.root / key / MANIFEST).is_file():  # committed while this task waited
+                return
+            staging = self._stage(key, inputs)
+            path = staging / f"scene={scene}/part.parquet"
+            if _read_staged(path, spec.table, scene) is not None:
+                return
+            table = _SceneChecker(spec, dataset).check(compute_scene(scene), scene)
+            write_table(table, path, spec.table)
 
     def _stage(self, key: str, inputs: Mapping[str, Any]) -> Path:
         """The staging folder of ``key``, emptied if it holds another run's inputs."""
         staging = self.root / f"{key}{_PARTIAL}"
         text = _inputs_text(inputs)
         marker = staging / _INPUTS
-        if staging.exists() and _staged_inputs(staging) != text:
+        if staging.exists() and _staged_inputs(staging) not in (text, None):
             shutil.rmtree(staging)
         elif staging.exists():
             log.info("%s: resuming from %s", key, staging)
         staging.mkdir(parents=True, exist_ok=True)
         if not marker.is_file():
-            tmp = marker.with_name(f".{_INPUTS}.tmp-{os.getpid()}")
+            tmp = marker.with_name(f".{_INPUTS}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
             tmp.write_text(text)
             os.replace(tmp, marker)
         return staging
 
-    def _commit(self, staging: Path, final: Path) -> bool:
-        """Rename the staging folder to the entry; False if another run committed it first."""
-        if (final / MANIFEST).is_file():
-            shutil.rmtree(staging, ignore_errors=True)
-            return False
-        if final.exists():  # a folder without manifest: debris of a failed removal
-            shutil.rmtree(final)
-        try:
-            os.replace(staging, final)
-        except OSError:
-            if (final / MANIFEST).is_file():
-                shutil.rmtree(staging, ignore_errors=True)
-                return False
-            raise
-        return True
+    def _commit(self, staging: Path, final: Path) -> None:
+        """Record the staged files and put the folder in place (the caller holds the lock)."""
+        record_files(staging)
+        commit_dir(staging, final)
 
     # -- reading -------------------------------------------------------------------------------
     def entries(self) -> list[CacheEntry]:
@@ -451,10 +495,28 @@ class DetectionCache:
             f"no detections {key!r} in store {self.store.root}; entries here: {committed}"
         )
 
-    def get(self, key: str) -> CacheEntry:
-        """The committed entry of ``key`` (or of a unique key prefix)."""
+    def get(self, key: str, *, check: bool = True) -> CacheEntry:
+        """The committed entry of ``key`` (or of a unique key prefix).
+
+        Raises:
+            UnknownName: no such entry.
+            SchemaError: the entry is damaged (``check``: its files differ from its record).
+        """
         key = self.resolve(key)
-        return CacheEntry(key, self.root / key, "cached", _read_manifest(self.root / key))
+        path = self.root / key
+        if check:
+            problems = verify(path)
+            if problems:
+                raise SchemaError(
+                    f"detections {key} are damaged: {'; '.join(problems[:3])}"
+                    f"{' ...' if len(problems) > 3 else ''}; re-run the command that made them "
+                    f"(it recomputes a damaged entry) or remove it with `lt3d detections rm "
+                    f"{key}`")
+        return CacheEntry(key, path, "cached", _read_manifest(path))
+
+    def verify(self, key: str, *, deep: bool = False) -> list[str]:
+        """What is wrong with a committed entry (:func:`lt3d.io.integrity.verify`)."""
+        return verify(self.root / self.resolve(key), deep=deep)
 
     def open(self, key: str) -> pa.Table:
         """All detections of an entry, scene after scene, as one table of its schema."""
@@ -481,15 +543,18 @@ class DetectionCache:
         """
         staging = self.root / f"{key}{_PARTIAL}"
         if key in self.partial_keys() and not self.has(key):
-            shutil.rmtree(staging)
+            with self.store.lock("detections", key):
+                shutil.rmtree(staging, ignore_errors=True)
             return key
         key = self.resolve(key)
-        trash = self.root / f".trash-{key}-{uuid.uuid4().hex[:8]}"
-        os.replace(self.root / key, trash)
-        shutil.rmtree(trash, ignore_errors=True)
-        staging = self.root / f"{key}{_PARTIAL}"
-        if staging.exists():
-            shutil.rmtree(staging)
+        with self.store.lock("detections", key):
+            if (self.root / key).exists():
+                trash = self.root / f".trash-{key}-{uuid.uuid4().hex[:8]}"
+                os.replace(self.root / key, trash)
+                shutil.rmtree(trash, ignore_errors=True)
+            staging = self.root / f"{key}{_PARTIAL}"
+            if staging.exists():
+                shutil.rmtree(staging, ignore_errors=True)
         return key
 
 

@@ -24,12 +24,13 @@ def run_detector(
     seed: int = 0,
     overrides: dict[str, Any] | None = None,
     on_scene: Callable[[str], None] | None = None,
+    force: bool = False,
 ) -> CacheEntry:
     """Run detector ``name`` on ``split`` of ``dataset``; return its cache entry.
 
     The cache key covers the detector's name, profile version, parameters (with ``overrides``),
     seed and the dataset's fingerprint and split: a second run with the same inputs computes
-    nothing; an interrupted run resumes with the missing scenes.
+    nothing; an interrupted run resumes with the missing scenes; ``force`` recomputes it.
     """
     store = store if isinstance(store, Store) else Store(store)
     ds = store.open_dataset(dataset)
@@ -52,5 +53,5 @@ def run_detector(
 
     return DetectionCache(store).run(
         spec, ds, split, compute,
-        notes={"simulated": reg.simulated, "description": reg.description},
+        notes={"simulated": reg.simulated, "description": reg.description}, force=force,
     )

@@ -195,6 +195,19 @@ def load_calibration(key: str, store: Store | str | Path | None = None) -> Calib
 
 
 
+def _cached(path: Path, store: Store) -> CalibrationResult | None:
+    """The stored artifact at ``path``, or None (absent, or damaged: then reported)."""
+    if not path.is_file():
+        return None
+    try:
+        found = load_calibration(str(path), store)
+    except InputError as exc:
+        log.warning("%s; computing it again", exc)
+        return None
+    log.info("%s: cached", found.key)
+    return CalibrationResult(found.key, path, "cached", found.artifact)
+
+
 @dataclass(frozen=True)
 class FusionInputs:
     """The tables a split's fusion needs, read once (never modified).
@@ -747,6 +760,7 @@ def calibrate(
     train_split: str = "mini_train",
     inputs: FusionInputs | None = None,
     params: Mapping[str, Any] | None = None,
+    force: bool = False,
 ) -> CalibrationResult:
     """Calibrate a late-fusion method's per-class parameters on ``split`` (module docstring).
 
@@ -763,6 +777,7 @@ def calibrate(
         inputs: the inputs already loaded by :func:`load_inputs` (must match the other args).
         params: fixed overrides of the preset (e.g. ``{"w": 0.5}``) the tuning starts from and
             keeps; they are part of the key and of the artifact's ``params``.
+        force: recompute even when the artifact is stored.
 
     Returns:
         The artifact: ``params`` (overrides of the preset), ``steps`` (every value tried and its
@@ -804,58 +819,61 @@ def calibrate(
     key, facts = calibration_key(method, ds, split, lidar_entry, cam_entry, eval_preset,
                                  train_split, g, overrides)
     path = _calibration_dir(st) / f"{key}.json"
-    if path.is_file():
-        found = load_calibration(str(path), st)
-        log.info("%s: cached", key)
-        return CalibrationResult(key, path, "cached", found.artifact)
-    if inputs is None:
-        inputs = load_inputs(dataset, split, lidar_key, camera_key, st)
-    # The full fusion first: it validates the inputs (``fuse``'s errors) before any shortcut.
-    prepared: tuple[pa.Table, api.LateData] | None = None
-    if inputs.camera is not None:
-        # What ``inputs.fuse`` does, keeping the matches for the search and the final fusion.
-        lidar = api._conform(inputs.lidar, "detections_3d", "lidar")
-        api._finite(lidar, ("score",), "lidar")
-        camera = api._conform(inputs.camera, "detections_2d", "camera_2d")
-        prepared = (lidar, api.prepare_late(lidar, camera, inputs.sensors, base))
-        fused = api.fuse_prepared(prepared[0], prepared[1], base).detections
-    else:
-        fused = inputs.fuse(method, overrides or None)
-    before = group_maps(inputs.evaluate(fused).summary)
-    order, counts, counted = class_order(inputs, train_split)
-    scorer = _Scorer(method, inputs, overrides, prepared)
-    if base.calibration == "temperature":
-        tuned, steps = _tune_temperature(scorer, base, order, g, overrides)
-    else:
-        tuned, steps = _tune_linear(scorer, base, order, g, overrides)
-    if prepared is not None:  # the tuned parameters change no match
-        fused = api.fuse_prepared(prepared[0], prepared[1], resolve_params(method, tuned))
-        after = group_maps(inputs.evaluate(fused.detections).summary)
-    else:
-        after = group_maps(inputs.evaluate(inputs.fuse(method, tuned)).summary)
-    accepted = not after["All"] < before["All"]
-    doc = {
-        "schema": SCHEMA,
-        "version": CALIBRATION_VERSION,
-        "key": key,
-        **facts,
-        "order": order,
-        "counts": dict(zip(order, counts, strict=True)),
-        "counted_split": counted,
-        "tuned_params": tuned,
-        "params": tuned if accepted else overrides,
-        "fused_config_hash": resolve_params(method, tuned if accepted else overrides or None
-                                            ).config_hash(),
-        "accepted": accepted,
-        "before": before,
-        "after": after,
-        "steps": steps,
-        "candidates": scorer.candidates,
-        "runtime_s": time.perf_counter() - t0,
-        "lt3d_version": lt3d.__version__,
-        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
-    }
-    write_json_atomic(path, doc)
-    log.info("%s: computed (All mAP %.4f -> %.4f, %d candidates, %.1f s)", key, before["All"],
-             after["All"], scorer.candidates, doc["runtime_s"])
-    return CalibrationResult(key, path, "computed", doc)
+    found = None if force else _cached(path, st)
+    if found is not None:
+        return found
+    with st.lock("calibration", key):  # one writer per key; a waiter then finds it cached
+        found = None if force else _cached(path, st)
+        if found is not None:
+            return found
+        if inputs is None:
+            inputs = load_inputs(dataset, split, lidar_key, camera_key, st)
+        # The full fusion first: it validates the inputs (``fuse``'s errors) before any shortcut.
+        prepared: tuple[pa.Table, api.LateData] | None = None
+        if inputs.camera is not None:
+            # What ``inputs.fuse`` does, keeping the matches for the search and the final fusion.
+            lidar = api._conform(inputs.lidar, "detections_3d", "lidar")
+            api._finite(lidar, ("score",), "lidar")
+            camera = api._conform(inputs.camera, "detections_2d", "camera_2d")
+            prepared = (lidar, api.prepare_late(lidar, camera, inputs.sensors, base))
+            fused = api.fuse_prepared(prepared[0], prepared[1], base).detections
+        else:
+            fused = inputs.fuse(method, overrides or None)
+        before = group_maps(inputs.evaluate(fused).summary)
+        order, counts, counted = class_order(inputs, train_split)
+        scorer = _Scorer(method, inputs, overrides, prepared)
+        if base.calibration == "temperature":
+            tuned, steps = _tune_temperature(scorer, base, order, g, overrides)
+        else:
+            tuned, steps = _tune_linear(scorer, base, order, g, overrides)
+        if prepared is not None:  # the tuned parameters change no match
+            fused = api.fuse_prepared(prepared[0], prepared[1], resolve_params(method, tuned))
+            after = group_maps(inputs.evaluate(fused.detections).summary)
+        else:
+            after = group_maps(inputs.evaluate(inputs.fuse(method, tuned)).summary)
+        accepted = not after["All"] < before["All"]
+        doc = {
+            "schema": SCHEMA,
+            "version": CALIBRATION_VERSION,
+            "key": key,
+            **facts,
+            "order": order,
+            "counts": dict(zip(order, counts, strict=True)),
+            "counted_split": counted,
+            "tuned_params": tuned,
+            "params": tuned if accepted else overrides,
+            "fused_config_hash": resolve_params(method, tuned if accepted else overrides or None
+                                                ).config_hash(),
+            "accepted": accepted,
+            "before": before,
+            "after": after,
+            "steps": steps,
+            "candidates": scorer.candidates,
+            "runtime_s": time.perf_counter() - t0,
+            "lt3d_version": lt3d.__version__,
+            "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+        write_json_atomic(path, doc)
+        log.info("%s: computed (All mAP %.4f -> %.4f, %d candidates, %.1f s)", key, before["All"],
+                 after["All"], scorer.candidates, doc["runtime_s"])
+        return CalibrationResult(key, path, "computed", doc)

@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from lt3d.errors import InputError, UnknownName
+from lt3d.io import faults
 from lt3d.io.parquet import read_table
 
 DATASET_TABLES = ("scenes", "samples", "sensors", "sweeps", "annotations")
@@ -132,25 +133,112 @@ class Store:
     def stage_dataset(self, name: str) -> Iterator[Path]:
         """Build a dataset in a staging folder; commit it by rename when the block succeeds.
 
-        A previous dataset of the same name is replaced only after the new one is complete.
-        On any error the staging folder is removed and the old dataset is left as it was.
+        A previous dataset of the same name is replaced only after the new one is complete
+        (:func:`staged_dir`). On any error the staging folder is removed and the old dataset is
+        left as it was. The dataset's lock is held meanwhile: one writer per dataset name.
         """
-        target = self.dataset_path(name)
-        self.datasets_dir.mkdir(parents=True, exist_ok=True)
-        staging = self.datasets_dir / f".staging-{name}-{uuid.uuid4().hex[:8]}"
-        staging.mkdir()
-        try:
+        with self.lock("dataset", check_name(name)), staged_dir(self.dataset_path(name)) as staging:
             yield staging
-            trash = None
-            if target.exists():
-                trash = self.datasets_dir / f".trash-{name}-{uuid.uuid4().hex[:8]}"
-                os.replace(target, trash)
-            os.replace(staging, target)
-            if trash is not None:
-                shutil.rmtree(trash, ignore_errors=True)
-        finally:
-            if staging.exists():
-                shutil.rmtree(staging, ignore_errors=True)
+
+    def lock(self, kind: str, key: str, *, shared: bool = False) -> Any:
+        """The lock of artifact ``kind``/``key`` in this store (:func:`lt3d.io.locks.key_lock`)."""
+        from lt3d.io.locks import key_lock
+
+        return key_lock(self.root, kind, key, shared=shared)
+
+
+_RENAME_EXCHANGE = 2
+_renameat2: Any = None
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``); False if unsupported."""
+    global _renameat2
+    if _renameat2 is None:
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            fn = libc.renameat2
+            fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                           ctypes.c_uint]
+            _renameat2 = fn
+        except (OSError, AttributeError):
+            _renameat2 = False
+    if _renameat2 is False:
+        return False
+    import ctypes
+
+    at_fdcwd = -100
+    rc = _renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: the file system cannot swap
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def commit_dir(staging: Path, final: Path) -> None:
+    """Put a complete staged folder at ``final``, replacing what was there, atomically.
+
+    The one way lt3d commits a folder (datasets, cache entries, evaluation outputs, reports,
+    sources). A reader sees the old folder or the new one, never a mix: the two are swapped in
+    one ``renameat2(RENAME_EXCHANGE)`` where the file system allows it (else the old one is
+    moved aside first, leaving a moment with no folder). The old folder is then deleted.
+    """
+    final.parent.mkdir(parents=True, exist_ok=True)
+    faults.point("commit", final)
+    if not final.exists():
+        try:
+            os.rename(staging, final)
+            return
+        except OSError as exc:
+            if not final.exists():
+                raise
+            del exc  # appeared meanwhile: replace it below
+    if final.is_file() or final.is_symlink():
+        raise InputError("expected a folder (or nothing) to write into, got a file",
+                         file=str(final))
+    if _exchange(staging, final):
+        shutil.rmtree(staging, ignore_errors=True)
+        return
+    trash = final.with_name(f".{final.name}.trash-{uuid.uuid4().hex[:8]}")
+    os.replace(final, trash)
+    os.replace(staging, final)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+def staging_path(final: Path) -> Path:
+    """A fresh staging folder name beside ``final`` (hidden: readers skip dot names)."""
+    return final.with_name(f".{final.name}.staging-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+@contextmanager
+def staged_dir(final: Path, *, record: bool = True) -> Iterator[Path]:
+    """A new staging folder beside ``final``, committed with :func:`commit_dir` on success.
+
+    With ``record`` the folder's file record (:mod:`lt3d.io.integrity`) is written just before
+    the commit. On any error (or interruption) the staging folder is removed and ``final`` is
+    untouched.
+    """
+    final = Path(final)
+    if final.is_file() or final.is_symlink():
+        raise InputError("expected a folder (or nothing) to write into, got a file",
+                         file=str(final))
+    final.parent.mkdir(parents=True, exist_ok=True)
+    staging = staging_path(final)
+    staging.mkdir()
+    try:
+        yield staging
+        if record:
+            from lt3d.io.integrity import record_files
+
+            record_files(staging)
+        commit_dir(staging, final)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> Path:
@@ -163,6 +251,7 @@ def write_bytes_atomic(path: Path, data: bytes) -> Path:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     try:
         tmp.write_bytes(data)
+        faults.point("write", path)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -14,6 +14,7 @@ import json
 import math
 import secrets
 import subprocess
+import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -26,10 +27,13 @@ import duckdb
 import pyarrow as pa
 
 import lt3d
-from lt3d.errors import UnknownName
+from lt3d.errors import LT3DError, UnknownName
+from lt3d.io import faults
 from lt3d.io.store import Store
 
 REGISTRY_FILE = "registry.duckdb"
+#: How long a registry open is retried while another process holds the file (seconds).
+_RETRY_S = 120.0
 TP_ERRORS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 METRIC_COLUMNS = ("run_id", "method", "preset", "metric", "class_name", "group_name", "lca",
                   "dist_th_m", "value")
@@ -122,34 +126,80 @@ class Registry:
         self.path = self.store.root / REGISTRY_FILE
 
     # -- connections ---------------------------------------------------------------------------
+    def _connect(self, read_only: bool) -> duckdb.DuckDBPyConnection:
+        """Open the file, retrying while another process (a user's DuckDB shell) holds it."""
+        deadline = time.monotonic() + _RETRY_S
+        sleep = 0.02
+        while True:
+            try:
+                return duckdb.connect(str(self.path), read_only=read_only)
+            except duckdb.IOException as exc:
+                if "lock" not in str(exc).lower() or time.monotonic() > deadline:
+                    raise LT3DError(f"{self.path}: cannot open the run registry ({exc})"
+                                    ) from None
+                time.sleep(sleep)
+                sleep = min(2 * sleep, 0.5)
+
+    @contextmanager
+    def _lock(self, shared: bool) -> Iterator[None]:
+        """The registry's lock: writers one at a time, readers together (never with a writer).
+
+        A store that cannot hold a lock file (read-only) is read without it.
+        """
+        from lt3d.io.locks import key_lock
+
+        try:
+            lock = key_lock(self.store.root, "registry", REGISTRY_FILE, shared=shared)
+            lock.__enter__()
+        except LT3DError:
+            if not shared:
+                raise
+            yield
+            return
+        try:
+            yield
+        finally:
+            lock.__exit__(None, None, None)
+
     @contextmanager
     def write(self) -> Iterator[duckdb.DuckDBPyConnection]:
-        """A short read-write connection (creates the tables on first use); commits on exit."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        con = duckdb.connect(str(self.path))
+        """A short read-write transaction (creates the tables on first use); commits on exit.
+
+        Writers take the registry's lock, so concurrent runs queue for a moment instead of
+        failing on DuckDB's file lock; the file is closed at once after each write.
+        """
         try:
-            con.execute(_ddl())
-            con.execute("begin transaction")
-            yield con
-            con.execute("commit")
-        except BaseException:
-            con.execute("rollback")
-            raise
-        finally:
-            con.close()
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise LT3DError(f"{self.path.parent}: cannot create the store ({exc.strerror})"
+                            ) from None
+        with self._lock(shared=False):
+            con = self._connect(read_only=False)
+            try:
+                con.execute(_ddl())
+                con.execute("begin transaction")
+                yield con
+                faults.point("registry", self.path)
+                con.execute("commit")
+            except BaseException:
+                con.execute("rollback")
+                raise
+            finally:
+                con.close()
 
     @contextmanager
     def read(self) -> Iterator[duckdb.DuckDBPyConnection]:
         """A read-only connection (an empty in-memory registry when none exists yet)."""
-        if self.path.is_file():
-            con = duckdb.connect(str(self.path), read_only=True)
-        else:
-            con = duckdb.connect()
-            con.execute(_ddl())
-        try:
-            yield con
-        finally:
-            con.close()
+        with self._lock(shared=True):
+            if self.path.is_file():
+                con = self._connect(read_only=True)
+            else:
+                con = duckdb.connect()
+                con.execute(_ddl())
+            try:
+                yield con
+            finally:
+                con.close()
 
     # -- writing -------------------------------------------------------------------------------
     def start_run(self, run_id: str, config_name: str, config_hash: str,

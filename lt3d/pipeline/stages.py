@@ -22,10 +22,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import shutil
 import time
-import uuid
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -37,7 +35,7 @@ import lt3d
 from lt3d.detections.cache import DetectionCache, canonical_json
 from lt3d.errors import InputError, LT3DError
 from lt3d.io.schemas import SCHEMA_VERSION
-from lt3d.io.store import Store, write_json_atomic, write_manifest
+from lt3d.io.store import Store, staged_dir, write_json_atomic, write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -191,48 +189,98 @@ def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
     key = f"{p['dataset']}-{_hash(inputs)}"
     record = store.root / "artifacts" / "ingest" / f"{key}.json"
     name = str(p["dataset"])
-    if record.is_file():
-        doc = json.loads(record.read_text())
-        if name in store.list_datasets() and store.open_dataset(name).fingerprint == doc[
-                "fingerprint"]:
+    force = bool(p.get("_force"))
+    source_dir = store.root / "sources" / key if p["source"]["kind"] == "synth" else None
+    hit = None if force else _ingested(store, name, record, source_dir)
+    if hit is not None:
+        return _result(step, store, p, key, "cached", t0, inputs,
+                       {"dataset": name, "fingerprint": hit})
+    with store.lock("dataset", name):
+        hit = None if force else _ingested(store, name, record, source_dir)
+        if hit is not None:  # ingested by another run while this one waited
             return _result(step, store, p, key, "cached", t0, inputs,
-                           {"dataset": name, "fingerprint": doc["fingerprint"]})
-    source = dict(p["source"])
-    if source["kind"] == "synth":
-        final = store.root / "sources" / key
-        if not (final / "lt3d_synth.json").is_file():
-            from lt3d.synth.generate import generate
-
-            partial = _synth_partial(store, key)
-            staged = partial / "_scenes"
-
-            def staged_or_written(fn: Callable[[Any], dict[str, Any]], jobs: list[Any]
-                                  ) -> Iterator[dict[str, Any]]:
-                for i, job in enumerate(jobs):
-                    done = staged / f"{job.name}.json"
-                    yield json.loads(done.read_text()) if done.is_file() else fn(job)
-                    for listener in SCENE_PROGRESS:
-                        listener(step.slot, i + 1, len(jobs))
-
-            generate(partial, scenes=int(source["scenes"]),
-                     samples_per_scene=int(source["samples_per_scene"]),
-                     seed=int(source["seed"]), scene_map=staged_or_written, resume=True)
-            shutil.rmtree(staged, ignore_errors=True)
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(partial, final)
-        version = json.loads((final / "lt3d_synth.json").read_text())["version"]
-        res = ingest_nuscenes(final, version, store, name=name)
-    else:
-        res = ingest_nuscenes(source["dataroot"], source["version"], store, name=name,
-                              sweeps=bool(source.get("sweeps")),
-                              check_files=bool(source.get("check_files")))
-    fingerprint = store.open_dataset(name).fingerprint
-    del res
-    write_json_atomic(record, {"key": key, "inputs": inputs, "fingerprint": fingerprint,
-                          "dataset": name, "lt3d_version": lt3d.__version__})
+                           {"dataset": name, "fingerprint": hit})
+        source = dict(p["source"])
+        if source["kind"] == "synth":
+            final = _synth_source(step, store, key, source, force)
+            version = json.loads((final / "lt3d_synth.json").read_text())["version"]
+            res = ingest_nuscenes(final, version, store, name=name)
+        else:
+            res = ingest_nuscenes(source["dataroot"], source["version"], store, name=name,
+                                  sweeps=bool(source.get("sweeps")),
+                                  check_files=bool(source.get("check_files")))
+        fingerprint = store.open_dataset(name).fingerprint
+        del res
+        write_json_atomic(record, {"key": key, "inputs": inputs, "fingerprint": fingerprint,
+                                   "dataset": name, "lt3d_version": lt3d.__version__})
     return _result(step, store, p, key, "computed", t0, inputs,
                    {"dataset": name, "fingerprint": fingerprint})
+
+
+def _ingested(store: Store, name: str, record: Path, source: Path | None) -> str | None:
+    """The fingerprint of the dataset when the ingest record matches an intact dataset.
+
+    ``source``: the synthetic source folder, which must be intact too (its sensor files are
+    what the detectors and the fusion read).
+    """
+    from lt3d.io.integrity import verify
+
+    if not record.is_file() or name not in store.list_datasets():
+        return None
+    try:
+        want = json.loads(record.read_text())["fingerprint"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if store.open_dataset(name).fingerprint != want:
+        return None
+    problems = verify(store.dataset_path(name))
+    if source is not None:
+        problems += verify(source) if (source / "lt3d_synth.json").is_file() else [
+            f"{source}: missing"]
+    if problems:
+        log.warning("dataset %s is damaged (%s); ingesting it again", name,
+                    "; ".join(problems[:3]))
+        return None
+    return str(want)
+
+
+def _synth_source(step: Step, store: Store, key: str, source: Mapping[str, Any],
+                  force: bool) -> Path:
+    """The committed synthetic source of ``key``, generated (or repaired) as needed.
+
+    The caller holds the dataset's lock. A source whose files differ from its record is
+    generated again (the same seed gives the same bytes).
+    """
+    from lt3d.io.integrity import record_files, verify
+    from lt3d.io.store import commit_dir
+
+    final = store.root / "sources" / key
+    if (final / "lt3d_synth.json").is_file() and not force:
+        problems = verify(final)
+        if not problems:
+            return final
+        log.warning("source %s is damaged (%s); generating it again", key,
+                    "; ".join(problems[:3]))
+    from lt3d.synth.generate import generate
+
+    partial = _synth_partial(store, key)
+    staged = partial / "_scenes"
+
+    def staged_or_written(fn: Callable[[Any], dict[str, Any]], jobs: list[Any]
+                          ) -> Iterator[dict[str, Any]]:
+        for i, job in enumerate(jobs):
+            done = staged / f"{job.name}.json"
+            yield json.loads(done.read_text()) if done.is_file() else fn(job)
+            for listener in SCENE_PROGRESS:
+                listener(step.slot, i + 1, len(jobs))
+
+    generate(partial, scenes=int(source["scenes"]),
+             samples_per_scene=int(source["samples_per_scene"]),
+             seed=int(source["seed"]), scene_map=staged_or_written, resume=True)
+    shutil.rmtree(staged, ignore_errors=True)
+    record_files(partial)
+    commit_dir(partial, final)
+    return final
 
 
 def _synth_partial(store: Store, key: str) -> Path:
@@ -275,8 +323,13 @@ def ingest_scene(step: Step, upstream: Upstream, scene: str, store: Store) -> st
     if job is None:
         raise InputError(f"expected a scene of the synthetic source, got {scene!r}",
                          field="scene")
-    result = write_scene(job)
-    write_json_atomic(_synth_partial(store, key) / "_scenes" / f"{scene}.json", result)
+    name = str(step.params["dataset"])
+    done = _synth_partial(store, key) / "_scenes" / f"{scene}.json"
+    with store.lock("dataset", name, shared=True), store.lock("source", f"{key}.{scene}"):
+        if done.is_file() or (store.root / "sources" / key / "lt3d_synth.json").is_file():
+            return scene  # written by another run meanwhile
+        result = write_scene(job)
+        write_json_atomic(done, result)
     return scene
 
 
@@ -344,7 +397,8 @@ def detect(step: Step, upstream: Upstream, store: Store) -> StageResult:
     else:
         spec, ds, split, compute, notes = _detector_job(step, upstream, store)
         todo = cache.missing_scenes(spec, ds, split)
-        entry = cache.run(spec, ds, split, _counting(step.slot, len(todo), compute), notes=notes)
+        entry = cache.run(spec, ds, split, _counting(step.slot, len(todo), compute), notes=notes,
+                          force=bool(p.get("_force")))
     inputs = {"detector": p["name"], "config": str(entry.manifest["config_hash"])[:16],
               "dataset": ds.fingerprint[:16], "split": p["split"]}
     return _result(step, store, p, entry.key, entry.status, t0, inputs,
@@ -362,7 +416,7 @@ def calibrate(step: Step, upstream: Upstream, store: Store) -> StageResult:
     lidar, camera = upstream["lidar"].key, upstream["camera"].key
     res = tune(str(p["method"]), ds, str(p["split"]), lidar, camera, store,
                grid=p.get("grid") or None, train_split=str(p["train_split"]),
-               params=dict(p.get("params") or {}))
+               params=dict(p.get("params") or {}), force=bool(p.get("_force")))
     inputs = {"method": p["method"], "params": _hash(p.get("params") or {}),
               "grid": _hash(p.get("grid") or {}), "lidar": lidar, "camera": camera,
               "split": p["split"], "train_split": p["train_split"]}
@@ -409,7 +463,8 @@ def fuse(step: Step, upstream: Upstream, store: Store) -> StageResult:
     spec, ds, split, compute, notes = fuse_job(**args, store=store)
     cache = DetectionCache(store)
     todo = cache.missing_scenes(spec, ds, split)
-    entry = cache.run(spec, ds, split, _counting(step.slot, len(todo), compute), notes=notes)
+    entry = cache.run(spec, ds, split, _counting(step.slot, len(todo), compute), notes=notes,
+                      force=bool(p.get("_force")))
     inputs = {"method": p["method"], "params": _hash(p.get("params") or {}),
               "lidar": args["lidar_key"], "camera": args["camera_key"],
               "calibration": args["calibration"]}
@@ -437,25 +492,22 @@ def evaluate(step: Step, upstream: Upstream, store: Store) -> StageResult:
               "breakdowns": ",".join(breakdowns), "version": STAGE_VERSIONS["evaluate"]}
     key = f"{preset.name}-{_hash(inputs)}"
     final = store.root / "evaluations" / key
+    force = bool(p.get("_force"))
     status = "cached"
-    if not (final / "_manifest.json").is_file():
-        status = "computed"
-        partial = final.with_name(f".{key}.partial-{uuid.uuid4().hex[:6]}")
-        try:
-            res = run_evaluate(det.key, ds.name, str(p["split"]), preset.name, partial, store,
-                               breakdowns)
-            write_manifest(partial / "_manifest.json", {
-                "key": key, "inputs": inputs, "method": p["method"],
-                "lt3d_version": lt3d.__version__, "schema_version": SCHEMA_VERSION,
-                "files": sorted(f.name for f in partial.iterdir()),
-            })
-            del res
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(partial, final)
-        finally:
-            if partial.exists():
-                shutil.rmtree(partial, ignore_errors=True)
+    if force or not _intact(final, "_manifest.json"):
+        with store.lock("evaluation", key):
+            if force or not _intact(final, "_manifest.json"):
+                status = "computed"
+                with staged_dir(final) as partial:
+                    res = run_evaluate(det.key, ds.name, str(p["split"]), preset.name, partial,
+                                       store, breakdowns)
+                    write_manifest(partial / "_manifest.json", {
+                        "key": key, "inputs": inputs, "method": p["method"],
+                        "lt3d_version": lt3d.__version__, "schema_version": SCHEMA_VERSION,
+                        "files": sorted(f.name for f in partial.iterdir()
+                                        if not f.name.startswith(".")),
+                    })
+                    del res
     summary = json.loads((final / "metrics_summary.json").read_text())
     return _result(step, store, p, key, status, t0, inputs, {
         "path": str(final), "method": p["method"], "preset": preset.name,
@@ -496,18 +548,21 @@ def ablate(step: Step, upstream: Upstream, store: Store) -> StageResult:
     key = f"ablation-{_hash(inputs)}"
     path = store.root / "ablation" / f"{key}.json"
     grid_path = path.with_name(f"{key}-grid.json")
+    force = bool(p.get("_force"))
     status = "cached"
-    if not (path.is_file() and grid_path.is_file()):
-        status = "computed"
-        ds = upstream["dataset"].ref["dataset"]
-        rows = run_ablation(ds, str(p["split"]), keys["lidar"], keys["camera_2d"],
-                            keys["camera_3d"], store, train_split=str(p["train_split"]),
-                            grid=p.get("grid") or None)
-        cells = matching_grid(ds, str(p["split"]), keys["lidar"], keys["camera_2d"],
-                              keys["camera_3d"], store)
-        # the grid first: the rows file is what marks the artifact complete
-        write_json_atomic(grid_path, [c.as_dict() for c in cells])
-        write_json_atomic(path, [r.as_dict() for r in rows])
+    if force or not (_json_ok(path) and _json_ok(grid_path)):
+        with store.lock("ablation", key):
+            if force or not (_json_ok(path) and _json_ok(grid_path)):
+                status = "computed"
+                ds = upstream["dataset"].ref["dataset"]
+                rows = run_ablation(ds, str(p["split"]), keys["lidar"], keys["camera_2d"],
+                                    keys["camera_3d"], store, train_split=str(p["train_split"]),
+                                    grid=p.get("grid") or None)
+                cells = matching_grid(ds, str(p["split"]), keys["lidar"], keys["camera_2d"],
+                                      keys["camera_3d"], store)
+                # the grid first: the rows file is what marks the artifact complete
+                write_json_atomic(grid_path, [c.as_dict() for c in cells])
+                write_json_atomic(path, [r.as_dict() for r in rows])
     return _result(step, store, p, key, status, t0, inputs,
                    {"path": str(path), "grid": str(grid_path)})
 
@@ -529,13 +584,16 @@ def report(step: Step, upstream: Upstream, store: Store) -> StageResult:
         inputs[f"{method}/{preset}"] = key
     key = f"report-{_hash(inputs)}"
     final = store.root / "reports" / key
+    force = bool(p.get("_force"))
     status = "cached"
-    if not (final / "report.html").is_file():
-        status = "computed"
-        writer = REPORT_WRITER.get("write")
-        if writer is None:
-            raise LT3DError("no report writer registered")
-        writer(store, str(p["run_id"]), final)
+    if force or not _intact(final, "report.html"):
+        with store.lock("report", key):
+            if force or not _intact(final, "report.html"):
+                status = "computed"
+                writer = REPORT_WRITER.get("write")
+                if writer is None:
+                    raise LT3DError("no report writer registered")
+                writer(store, str(p["run_id"]), final)
     return _result(step, store, p, key, status, t0, inputs,
                    {"html": str(final / "report.html"), "markdown": str(final / "report.md")})
 
@@ -549,6 +607,35 @@ def _default_report_writer(store: Store, run_id: str, out_dir: Path) -> None:
 #: The report writer (replaceable in tests); ``write(store, run_id, out_dir)``.
 REPORT_WRITER: dict[str, Callable[[Store, str, Path], None]] = {
     "write": _default_report_writer}
+
+
+# -- integrity -------------------------------------------------------------------------------
+def _intact(folder: Path, marker: str) -> bool:
+    """Whether a committed artifact folder exists with ``marker`` and matches its file record.
+
+    A damaged one is reported (and then recomputed by the caller).
+    """
+    from lt3d.io.integrity import verify
+
+    if not (folder / marker).is_file():
+        return False
+    problems = verify(folder)
+    if problems:
+        log.warning("%s is damaged (%s); computing it again", folder, "; ".join(problems[:3]))
+        return False
+    return True
+
+
+def _json_ok(path: Path) -> bool:
+    """Whether a single-file JSON artifact exists and parses."""
+    if not path.is_file():
+        return False
+    try:
+        json.loads(path.read_text())
+    except (OSError, ValueError):
+        log.warning("%s is damaged (not JSON); computing it again", path)
+        return False
+    return True
 
 
 # -- dispatch --------------------------------------------------------------------------------

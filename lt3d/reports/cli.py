@@ -90,14 +90,26 @@ def sql(
     store: StoreOpt = None,
     max_rows: Annotated[int, typer.Option(help="Rows to print (the file gets all).")] = 100,
 ) -> None:
-    """Run a SQL query (or a sql/ file) over DuckDB views of the store."""
-    from lt3d.reports.duck import parse_param, read_query, run_sql
+    """Run one read-only SQL query (or a sql/ file) over DuckDB views of the store.
+
+    Only a SELECT (or an EXPLAIN of one) runs; COPY, ATTACH, CREATE, INSTALL, SET and every other
+    statement are refused (exit 2). --param run_id=latest (run, run_a, run_b too; latest~N, a
+    run id prefix) is resolved with the registry, as lt3d runs show does.
+    """
+    from lt3d.reports.duck import (
+        parse_param,
+        query_params,
+        read_query,
+        resolve_run_params,
+        run_sql,
+    )
 
     try:
         if (query is None) == (file is None):
             raise LT3DError("expected a QUERY argument or --file FILE (one of them)")
         params = dict(parse_param(p) for p in param or [])
         text = read_query(file) if file is not None else str(query)
+        params = resolve_run_params(store, params, query_params(text))
         result = run_sql(store, text, params)
         if out is not None:
             write_result(result, out)

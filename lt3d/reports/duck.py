@@ -30,11 +30,23 @@ it yet):
 Values never enter SQL text: queries take ``$name`` parameters. The only text interpolated into
 the view definitions is the list of file paths found in the store, each quoted as a SQL string
 literal (single quotes doubled).
+
+Read-only (issue 11): once the views exist, :func:`connect` locks the connection down
+(``LOCKDOWN``): DuckDB may then read only the Parquet files the views read (``allowed_paths``,
+with ``enable_external_access`` off: no other file, inside the store or out, can be read,
+written, attached or globbed), no extension is installed or loaded, no secret persisted, and
+``lock_configuration`` forbids any later ``SET``/``RESET``/``PRAGMA`` of a setting. On top of
+that, :func:`query` (which :func:`run_sql`, :func:`run_checks` and ``lt3d sql`` use) runs only
+one statement, and only a read: a ``SELECT`` (``WITH``, ``FROM``, ``VALUES``, ``DESCRIBE``,
+``SHOW``, ``SUMMARIZE`` and ``PIVOT ... IN (...)`` are selects too) or an ``EXPLAIN`` of one;
+``COPY``, ``ATTACH``, ``CREATE``, ``INSERT``, ``INSTALL``, ``LOAD``, ``SET``, ``PRAGMA``, ``CALL``
+and every other statement type are refused with a :class:`QueryError` naming it.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import re
 import time
@@ -47,9 +59,12 @@ import duckdb
 import pyarrow as pa
 
 from lt3d.errors import LT3DError
+from lt3d.io.integrity import verify
 from lt3d.io.schemas import schema_of
 from lt3d.io.store import DATASET_TABLES, Store
 from lt3d.taxonomy import available_taxonomies, load_taxonomy
+
+log = logging.getLogger(__name__)
 
 #: Folder of the SQL files (``reports/``, ``checks/``), beside the package in the checkout.
 SQL_DIR = Path(__file__).resolve().parents[2] / "sql"
@@ -72,6 +87,24 @@ VIEWS = (
 )
 _VIEW_DATASET_TABLES = tuple(t for t in DATASET_TABLES if t in ("samples", "sensors",
                                                                  "annotations"))
+#: DuckDB settings :func:`connect` applies once the views exist (``allowed_paths`` first, then
+#: these, then ``lock_configuration``), checked against ``duckdb_settings()`` of DuckDB 2.0.
+LOCKDOWN: tuple[tuple[str, bool | str], ...] = (
+    ("autoinstall_known_extensions", False),
+    ("autoload_known_extensions", False),
+    ("allow_community_extensions", False),
+    ("allow_extension_repositories", "forbidden"),
+    ("allow_persistent_secrets", False),
+    ("enable_external_access", False),
+)
+#: Parameters whose value is a run reference (``latest``, ``latest~N``, an id or unique prefix):
+#: ``lt3d sql --param`` resolves them with the registry (:func:`resolve_run_params`).
+RUN_PARAMS = frozenset({"run", "run_id", "run_a", "run_b"})
+#: Leading keywords named in a refusal instead of DuckDB's statement type (``INSTALL`` is a
+#: ``LOAD`` statement to DuckDB, ``PRAGMA threads = 1`` a ``SET``, ...).
+_KEYWORD_LABELS = {w: w for w in ("COPY", "INSTALL", "LOAD", "PRAGMA", "RESET", "USE", "IMPORT",
+                                  "CHECKPOINT", "PIVOT", "UNPIVOT")} | {"FORCE": "INSTALL"}
+_LEAD_RE = re.compile(r"(?:\s+|--[^\n]*(?:\n|$)|/\*.*?\*/)*", flags=re.DOTALL)
 _NUMERIC_RE = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
 _INT_RE = re.compile(r"^[+-]?\d+$")
 
@@ -173,11 +206,12 @@ def _load_table(con: duckdb.DuckDBPyConnection, name: str, table: pa.Table) -> N
 
 
 def _files_view(con: duckdb.DuckDBPyConnection, view: str, files: list[tuple[Path, dict[str, Any]]],
-                extra: pa.Schema, schema: pa.Schema) -> None:
+                extra: pa.Schema, schema: pa.Schema, reads: set[str]) -> None:
     """A view over Parquet files of one schema, each file's ``extra`` columns in front.
 
     The ``extra`` values go into a small in-memory table joined on the file name (so they are
     data, not SQL text); without files the view selects from an empty table of the same columns.
+    The files' resolved paths are added to ``reads`` (what the locked connection may read).
     """
     cols = ", ".join(f"d.{_ident(f.name)}" for f in schema)
     extra_cols = ", ".join(f"f.{_ident(f.name)}" for f in extra)
@@ -187,6 +221,7 @@ def _files_view(con: duckdb.DuckDBPyConnection, view: str, files: list[tuple[Pat
         con.execute(f"create view {_ident(view)} as select * from {_ident('_empty_' + view)}")
         return
     paths = [p.resolve() for p, _ in files]
+    reads.update(p.as_posix() for p in paths)
     index = pa.table(
         {"filename": [p.as_posix() for p in paths],
          **{f.name: pa.array([v[f.name] for _, v in files], f.type) for f in extra}}
@@ -211,12 +246,21 @@ def _opt_str(value: Any) -> str | None:
     return None if value is None else str(value)
 
 
+def _intact(folder: Path) -> bool:
+    """Whether a committed folder matches its file record; a damaged one is left out, logged."""
+    problems = verify(folder)
+    if problems:
+        log.warning("%s is damaged and left out of the views (%s); `lt3d check --deep` lists "
+                    "what is damaged, a re-run recomputes it", folder, "; ".join(problems[:2]))
+    return not problems
+
+
 def _visible(folder: Path) -> list[Path]:
-    """Sub-folders of ``folder`` that are committed (no dot prefix, no ``.partial`` suffix)."""
+    """Sub-folders of ``folder`` that are committed and intact (no dot prefix, no ``.partial``)."""
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")
-                  and not p.name.endswith(".partial"))
+                  and not p.name.endswith(".partial") and _intact(p))
 
 
 def _detection_entries(store: Store) -> list[tuple[Path, dict[str, Any]]]:
@@ -250,7 +294,8 @@ def _detection_entries(store: Store) -> list[tuple[Path, dict[str, Any]]]:
     return out
 
 
-def _register_detections(con: duckdb.DuckDBPyConnection, store: Store) -> None:
+def _register_detections(con: duckdb.DuckDBPyConnection, store: Store,
+                         reads: set[str]) -> None:
     entries = _detection_entries(store)
     _load_table(con, "detection_entries", pa.Table.from_pylist(
         [e for _, e in entries], schema=_ENTRY_SCHEMA))
@@ -262,7 +307,7 @@ def _register_detections(con: duckdb.DuckDBPyConnection, store: Store) -> None:
             for folder, e in entries if e["table_name"] == table
             for part in sorted(folder.glob("scene=*/*.parquet"))
         ]
-        _files_view(con, view, files, extra, schema_of(table))
+        _files_view(con, view, files, extra, schema_of(table), reads)
     cols = ", ".join(f"d.{_ident(f.name)}" for f in schema_of("detections_3d"))
     keys = ", ".join(f"d.{_ident(k)}" for k in keep)
     con.execute(
@@ -272,22 +317,24 @@ def _register_detections(con: duckdb.DuckDBPyConnection, store: Store) -> None:
     )
 
 
-def _register_datasets(con: duckdb.DuckDBPyConnection, store: Store) -> None:
-    names = store.list_datasets()
+def _register_datasets(con: duckdb.DuckDBPyConnection, store: Store,
+                       reads: set[str]) -> None:
+    names = [n for n in store.list_datasets() if _intact(store.datasets_dir / n)]
     extra = pa.schema([("dataset", pa.string())])
     for table in _VIEW_DATASET_TABLES:
         files = [
             (store.datasets_dir / n / f"{table}.parquet", {"dataset": n})
             for n in names if (store.datasets_dir / n / f"{table}.parquet").is_file()
         ]
-        _files_view(con, table, files, extra, schema_of(table))
+        _files_view(con, table, files, extra, schema_of(table), reads)
 
 
 def _float(v: Any) -> float | None:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
 
 
-def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store) -> None:
+def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store,
+                          reads: set[str]) -> None:
     rows = []
     folders = []
     for folder in _visible(store.root / "evaluations"):
@@ -320,7 +367,7 @@ def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store) -> None:
             (f / f"{table}.parquet", {"evaluation_key": f.name})
             for f in folders if (f / f"{table}.parquet").is_file()
         ]
-        _files_view(con, view, files, extra, schema_of(table))
+        _files_view(con, view, files, extra, schema_of(table), reads)
 
 
 def _calibration_rows(store: Store) -> list[dict[str, Any]]:
@@ -406,25 +453,147 @@ def connect(store: Store | str | Path | None = None, *,
         threads: DuckDB worker threads (default: DuckDB's, one per core).
 
     Returns:
-        The connection; close it when done (it holds no lock on the store's files).
+        The connection, locked down (:func:`lock_down`): it reads the views' files and nothing
+        else, and its settings cannot change. Close it when done (it holds no lock on the
+        store's files).
     """
     st = store if isinstance(store, Store) else Store(store)
     con = duckdb.connect()
+    reads: set[str] = set()
     try:
         if threads is not None:
             con.execute(f"set threads = {int(threads)}")
-        _register_datasets(con, st)
-        _register_detections(con, st)
-        _register_evaluations(con, st)
+        _register_datasets(con, st, reads)
+        _register_detections(con, st, reads)
+        _register_evaluations(con, st, reads)
         _register_registry(con, st)
         _load_table(con, "calibration_params",
                     pa.Table.from_pylist(_calibration_rows(st), schema=_CALIBRATION_SCHEMA))
         _load_table(con, "taxonomy",
                     pa.Table.from_pylist(_taxonomy_rows(), schema=_TAXONOMY_SCHEMA))
+        lock_down(con, sorted(reads))
     except BaseException:
         con.close()
         raise
     return con
+
+
+def lock_down(con: duckdb.DuckDBPyConnection, reads: list[str]) -> None:
+    """Make ``con`` read-only for good: it may read the files ``reads`` and nothing else.
+
+    Sets ``allowed_paths`` to ``reads`` (exact resolved paths: the views' Parquet files), then
+    the :data:`LOCKDOWN` settings (``enable_external_access`` off: no other file can be read,
+    written, attached or globbed; no extension installed or loaded), then
+    ``lock_configuration``, after which no ``SET``, ``RESET`` or ``PRAGMA`` can undo them.
+    """
+    con.execute("set allowed_paths = $paths", {"paths": reads})
+    for name, value in LOCKDOWN:
+        con.execute(f"set {name} = $value", {"value": value})
+    con.execute("set lock_configuration = true")
+
+
+def _skip_lead(text: str) -> str:
+    """``text`` without its leading white space and comments."""
+    m = _LEAD_RE.match(text)
+    return text[m.end():] if m else text
+
+
+def _leading_word(text: str) -> str:
+    """The first keyword of a statement (after comments), uppercased; '' when none."""
+    m = re.match(r"[A-Za-z_]+", _skip_lead(text))
+    return m.group(0).upper() if m else ""
+
+
+def _explains_a_select(con: duckdb.DuckDBPyConnection, text: str) -> bool:
+    """Whether an EXPLAIN statement explains one SELECT (``EXPLAIN [ANALYZE] [(opts)] select``)."""
+    rest = _skip_lead(text)
+    m = re.match(r"explain\b", rest, flags=re.IGNORECASE)
+    if m is None:
+        return False
+    rest = _skip_lead(rest[m.end():])
+    m = re.match(r"analy[sz]e\b", rest, flags=re.IGNORECASE)
+    if m is not None:
+        rest = _skip_lead(rest[m.end():])
+    candidates = [rest]
+    m = re.match(r"\((?:[^()'\"]|'(?:[^']|'')*')*\)", rest)
+    if m is not None:
+        candidates.append(rest[m.end():])
+    for candidate in candidates:
+        try:
+            inner = con.extract_statements(candidate)
+        except duckdb.Error:
+            continue
+        if len(inner) == 1 and inner[0].type == duckdb.StatementType.SELECT:
+            return True
+    return False
+
+
+def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:
+    """Refuse ``sql`` unless it is exactly one read: a SELECT, or an EXPLAIN of one.
+
+    Raises:
+        QueryError: a syntax error; a statement of another type (named in the message: COPY,
+            ATTACH, CREATE, INSERT, DELETE, INSTALL, LOAD, SET, PRAGMA, CALL, ...), checked for
+            every statement first; then more than one statement, or none.
+    """
+    try:
+        statements = con.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise QueryError(str(exc).strip()) from None
+    for st in statements:
+        if st.type == duckdb.StatementType.SELECT:
+            continue
+        if st.type == duckdb.StatementType.EXPLAIN:
+            if _explains_a_select(con, st.query):
+                continue
+            raise QueryError("lt3d sql is read-only: EXPLAIN is allowed of a SELECT query only")
+        label = _KEYWORD_LABELS.get(_leading_word(st.query), st.type.name.replace("_", " "))
+        if label in ("COPY", "COPY DATABASE", "EXPORT"):
+            hint = "use --out FILE.csv|.parquet to save a result"
+        elif label in ("PIVOT", "UNPIVOT", "MULTI"):
+            hint = "list the pivoted values: PIVOT ... ON col IN (...)"
+        else:
+            hint = "only SELECT queries, and EXPLAIN of one, run"
+        raise QueryError(f"lt3d sql is read-only: {label} statements are not allowed ({hint})")
+    if len(statements) != 1:
+        raise QueryError(f"expected one SQL statement, got {len(statements)}"
+                         + (" (lt3d sql runs one query at a time)" if statements else ""))
+
+
+def resolve_run_params(store: Store | str | Path | None, params: dict[str, Any],
+                       names: set[str] | None = None) -> dict[str, Any]:
+    """``params`` with each run reference resolved to its run id, as ``lt3d runs show`` does.
+
+    A parameter named in :data:`RUN_PARAMS` (``run``, ``run_id``, ``run_a``, ``run_b``) with a
+    string value (``latest``, ``latest~N``, a run id or a unique prefix of one) becomes the run
+    id the registry resolves it to; others are returned as they are.
+
+    Args:
+        store: the store (or its root) whose registry resolves the runs.
+        params: parameter values (``parse_param`` results).
+        names: resolve only these parameters (the ones the query uses); default all.
+
+    Raises:
+        QueryError: no run, or more than one, matches; a malformed ``latest~N``.
+    """
+    todo = {k for k, v in params.items() if k in RUN_PARAMS and isinstance(v, str)
+            and (names is None or k in names)}
+    if not todo:
+        return dict(params)
+    from lt3d.pipeline.registry import Registry
+
+    reg = Registry(store)
+    out = dict(params)
+    for name in sorted(todo):
+        ref = str(params[name])
+        if ref.startswith("latest~") and not ref[7:].isdigit():
+            raise QueryError(f"--param {name}={ref}: expected latest, latest~N (N >= 0), a run"
+                             " id or a unique prefix of one")
+        try:
+            out[name] = reg.resolve(ref)
+        except (LT3DError, duckdb.Error) as exc:
+            raise QueryError(f"--param {name}={ref}: {exc}") from None
+    return out
 
 
 def read_query(query_or_path: str | Path) -> str:
@@ -472,12 +641,14 @@ def query_params(sql: str) -> set[str]:
 
 def query(con: duckdb.DuckDBPyConnection, sql: str,
           params: dict[str, Any] | None = None) -> pa.Table:
-    """Run ``sql`` with ``$name`` parameters bound on an open connection.
+    """Run ``sql`` (one read statement) with ``$name`` parameters bound on an open connection.
 
     Raises:
-        QueryError: an unknown or missing parameter, or DuckDB refused the query (syntax,
-            unknown view or column).
+        QueryError: not one read statement (:func:`check_read_only`), an unknown or missing
+            parameter, or DuckDB refused the query (syntax, unknown view or column, a file
+            outside the views).
     """
+    check_read_only(con, sql)
     given = set(params or {})
     wanted = query_params(sql)
     if given - wanted:
@@ -491,6 +662,8 @@ def query(con: duckdb.DuckDBPyConnection, sql: str,
         if rel is None:
             return pa.table({})
         return rel.to_arrow_table()
+    except duckdb.PermissionException as exc:
+        raise QueryError(f"lt3d sql reads the store's views only: {str(exc).strip()}") from None
     except duckdb.Error as exc:
         raise QueryError(str(exc).strip()) from None
 

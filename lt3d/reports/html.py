@@ -34,10 +34,7 @@ import base64
 import html
 import json
 import math
-import os
 import re
-import shutil
-import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -50,7 +47,7 @@ import pyarrow.compute as pc
 
 from lt3d.errors import InputError, LT3DError
 from lt3d.io.parquet import read_table
-from lt3d.io.store import Store, in_split
+from lt3d.io.store import Store, in_split, staged_dir
 from lt3d.pipeline.registry import Registry
 from lt3d.reports import gallery, plots
 from lt3d.taxonomy import GROUPS
@@ -792,9 +789,7 @@ def write_report(store: Store | str | Path | None, run_id: str, out_dir: str | P
     names = [b.name for s in sections for b in s.blocks if isinstance(b, Image)]
     if len(set(names)) != len(names):
         raise ValueError(f"figure names: expected unique names, got {names}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
+    with staged_dir(out) as tmp:
         (tmp / "figures").mkdir(parents=True)
         for s in sections:
             for b in s.blocks:
@@ -802,14 +797,4 @@ def write_report(store: Store | str | Path | None, run_id: str, out_dir: str | P
                     (tmp / "figures" / f"{b.name}.png").write_bytes(b.png)
         (tmp / "report.html").write_text(render_html(title, sections), encoding="utf-8")
         (tmp / "report.md").write_text(render_markdown(title, sections), encoding="utf-8")
-        trash = None
-        if out.exists():
-            trash = out.parent / f".{out.name}.trash-{uuid.uuid4().hex[:8]}"
-            os.replace(out, trash)
-        os.replace(tmp, out)
-        if trash is not None:
-            shutil.rmtree(trash, ignore_errors=True)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return ReportPaths(out / "report.html", out / "report.md", out / "figures")

@@ -32,6 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from lt3d.io import faults
 from lt3d.synth.bodies import make_bodies, part_template
 from lt3d.synth.camera import CameraView, ground_layer, make_scenery, make_view, render
 from lt3d.synth.catalog import Catalog, load_catalog
@@ -188,6 +189,7 @@ class _Writer:
     def write_bytes(self, rel: str, data: bytes) -> None:
         path = self.root / rel
         path.parent.mkdir(parents=True, exist_ok=True)
+        faults.point("synth", path)
         path.write_bytes(data)
         self.files += 1
 
@@ -195,6 +197,7 @@ class _Writer:
         ok, buf = cv2.imencode(".jpg", image, self.jpeg_params)
         if not ok:
             raise RuntimeError(f"{rel}: JPEG encoding failed")
+        faults.point("synth", self.root / rel)
         (self.root / rel).write_bytes(buf.tobytes())
 
     def write_jpeg(self, rel: str, image: np.ndarray) -> None:

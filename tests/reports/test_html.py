@@ -161,8 +161,9 @@ def test_markdown_twin(world: dict[str, Any]) -> None:
 
 
 def _files(root: Path) -> dict[str, bytes]:
+    """The report's content (its file record, ``.files.json``, holds times: not content)."""
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != "screenshot.png"}
+            if p.is_file() and p.name != "screenshot.png" and not p.name.startswith(".")}
 
 
 def test_same_inputs_same_bytes(world: dict[str, Any], tmp_path: Path) -> None:

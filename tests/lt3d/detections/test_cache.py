@@ -49,7 +49,7 @@ def test_miss_then_hit(tmp_path: Path, world: Any, make_3d: Callable[..., Any]) 
     assert entry.key == cache.key(SPEC, world.dataset, "all")
     assert entry.key.startswith("centerpoint-") and len(entry.key) == len("centerpoint-") + 16
     assert entry.path == tmp_path / "store" / "detections" / entry.key
-    assert sorted(p.name for p in entry.path.iterdir()) == ["_manifest.json"] + [
+    assert sorted(p.name for p in entry.path.iterdir()) == [".files.json", "_manifest.json"] + [
         f"scene={s}" for s in sorted(world.scenes)]
     m = json.loads((entry.path / "_manifest.json").read_text())
     assert m["status"] == "complete" and m["schema_version"] == SCHEMA_VERSION

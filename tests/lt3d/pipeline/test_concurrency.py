@@ -1,0 +1,124 @@
+"""Many writers on one store (issue 11): concurrent benchmarks, one computation per key, repair.
+
+Every test compares with one uninterrupted in-process run of the small config (``reference``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lt3d.io.store import Store
+from lt3d.pipeline.benchmark import run_benchmark
+from lt3d.pipeline.maintenance import scan
+from lt3d.pipeline.registry import Registry
+
+from .world import SMALL_TOML, artifact_digests, small_config
+
+# Several processes at once: keep them on one xdist worker with the other heavy runs.
+pytestmark = pytest.mark.xdist_group("concurrency")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("concurrency_ref") / "store"
+    run_benchmark(small_config(), Store(root))
+    return root
+
+
+def _files(root: Path, folder: str) -> dict[str, int]:
+    """Relative path -> size of every file under ``root/folder`` (dot files aside)."""
+    base = root / folder
+    return {p.relative_to(base).as_posix(): p.stat().st_size for p in sorted(base.rglob("*"))
+            if p.is_file() and not any(part.startswith(".") for part in
+                                       p.relative_to(base).parts)}
+
+
+def _lt3d(*args: str) -> subprocess.Popen[str]:
+    env = {**os.environ, "LT3D_LOG_LEVEL": "WARNING"}
+    env.pop("PREFECT_API_URL", None)
+    return subprocess.Popen([sys.executable, "-m", "lt3d", *args], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def _finish(procs: list[subprocess.Popen[str]], timeout_s: float = 900) -> list[str]:
+    outs = [p.communicate(timeout=timeout_s)[0] for p in procs]
+    for p, out in zip(procs, outs, strict=True):
+        assert p.returncode == 0, out
+        assert "Traceback" not in out, out
+    return outs
+
+
+def test_three_concurrent_benchmarks_on_one_fresh_store(reference: Path, tmp_path: Path) -> None:
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL_TOML)
+    store = tmp_path / "store"
+    _finish([_lt3d("benchmark", str(config), "--store", str(store), "--no-prefect")
+             for _ in range(3)])
+    assert artifact_digests(store) == artifact_digests(reference)
+    assert _files(store, "sources") == _files(reference, "sources")  # every sensor file
+    assert scan(Store(store), deep=True) == []
+    runs = Registry(store).runs().to_pylist()
+    assert len(runs) == 3 and {r["status"] for r in runs} == {"completed"}
+    # each stage was computed by exactly one of the three runs; the others found it
+    stages: dict[str, list[str]] = {}
+    for r in runs:
+        for s in Registry(store).run(r["run_id"])["stages"]:
+            if s["stage"] != "check":
+                stages.setdefault(s["slot"], []).append(s["status"])
+    for slot, statuses in stages.items():
+        assert sorted(statuses) == ["cached", "cached", "computed"], (slot, statuses)
+
+
+def test_concurrent_detect_of_one_key_computes_it_once(reference: Path, tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    args = ("detect", "sim-lidar", "--dataset", "small", "--split", "mini_val", "--seed", "11",
+            "--store", str(store))
+    outs = _finish([_lt3d(*args) for _ in range(4)])
+    statuses = sorted(o.split(": ", 1)[1].split(",")[0] for o in outs)
+    assert statuses == ["cached", "cached", "cached", "computed"], outs
+    keys = {o.split("key ")[1].split(",")[0] for o in outs}
+    assert len(keys) == 1
+    manifest = json.loads((store / "detections" / keys.pop() / "_manifest.json").read_text())
+    assert manifest["run"]["scenes_reused"] == 0  # one run computed every scene
+
+
+def test_damaged_artifacts_are_found_and_recomputed(reference: Path, tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    part = sorted((store / "detections").glob("sim-lidar-*/scene=*/part.parquet"))[0]
+    part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])  # truncated
+    image = sorted((store / "sources").glob("*/samples/CAM_FRONT/*.jpg"))[0]
+    image.unlink()  # a sensor file gone
+    table = sorted((store / "evaluations").glob("*/eval_gt.parquet"))[0]
+    table.write_bytes(bytes(table.stat().st_size))  # same size, other content
+    calibration = sorted((store / "calibration").glob("*.json"))[0]
+    calibration.write_text(calibration.read_text()[:100])
+
+    found = {(f.kind, f.folder, f.key) for f in scan(Store(store))}
+    assert found == {("damaged", "detections", part.parent.parent.name),
+                     ("damaged", "sources", image.parents[2].name),
+                     ("damaged", "evaluations", table.parent.name),
+                     ("damaged", "calibration", calibration.stem)}
+
+    run = run_benchmark(small_config(), Store(store))
+    status = {slot: r.status for slot, r in run.results.items()}
+    assert status["ingest"] == "computed"  # the source was generated again
+    assert status[f"detect:lidar:{part_split(store, part)}"] == "computed"
+    assert status["calibrate:mmlf"] == "computed"
+    assert artifact_digests(store) == artifact_digests(reference)
+    assert _files(store, "sources") == _files(reference, "sources")
+    assert scan(Store(store), deep=True) == []
+
+
+def part_split(store: Path, part: Path) -> str:
+    """The split of the detection entry holding ``part``."""
+    manifest = json.loads((part.parent.parent / "_manifest.json").read_text())
+    return str(manifest["split"])
