@@ -2,21 +2,45 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.logging import RichHandler
 from rich.table import Table
+from typer.core import TyperGroup
 
 from lt3d.cliutil import StoreOpt, console, err_console
 from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
 
+
+class _Group(TyperGroup):
+    """The top-level command group: an error that reaches it exits 2 with a message.
+
+    An :class:`~lt3d.errors.LT3DError` or :class:`OSError` that a command lets through (a
+    read-only store, a full disk, a file where a folder is expected) is printed as
+    ``error: <the file>: <strerror>`` (:func:`lt3d.cliutil.fail`) instead of a traceback. A
+    broken pipe is left to click, and ``KeyboardInterrupt`` is not caught.
+    """
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except LT3DError as exc:
+            raise _fail(exc) from None
+        except OSError as exc:
+            if exc.errno == errno.EPIPE:
+                raise
+            raise _fail(exc) from None
+
+
 app = typer.Typer(
+    cls=_Group,
     name="lt3d",
     help="Long-Tailed 3D Detection: ingest, detect, fuse, evaluate and report.",
     no_args_is_help=True,
@@ -294,6 +318,7 @@ def detect(
             overrides[key] = value
     try:
         reg = get_detector(detector)
+        reg.params(overrides, label="--set")  # checked before anything is read or written
         ds = Store(store).open_dataset(dataset)
         n = sum(1 for s in ds.read("scenes").column("splits").to_pylist() if split in s)
         with Progress(console=err_console, transient=True) as progress:

@@ -104,10 +104,11 @@ def export_cmd(
 ) -> None:
     """Export an entry to a nuScenes submission JSON or COCO results JSON."""
     from lt3d.detections.cache import DetectionCache
-    from lt3d.detections.formats import load_categories
+    from lt3d.detections.formats import check_output_file, load_categories
     from lt3d.detections.stage import export_detections
 
     try:
+        check_output_file(out)  # before the work: the export is one file, written atomically
         cache = DetectionCache(store)
         entry = cache.get(key)
         ds = cache.store.open_dataset(dataset) if dataset is not None else None

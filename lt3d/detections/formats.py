@@ -9,8 +9,9 @@ on error):
   of :mod:`lt3d.metrics.fastjson` (no Python object per box); files it cannot vouch for are
   re-read with Python's ``json`` to give the exact error. ``size`` is nuScenes' ``[w, l, h]``;
   an empty ``attribute_name`` becomes null; ``detection_index`` is the position in the sample's
-  list. The results key names the sample (a box's own ``sample_token`` field is not read).
-  Refused: a sample token not in the dataset or not in the split, a duplicate key, a class not in
+  list. The results key names the sample; a box's own ``sample_token`` field, if present, must
+  be that key. Refused: a sample token not in the dataset or not in the split, a duplicate key,
+  a box whose ``sample_token`` is not its results key, a class not in
   the taxonomy, a missing or non-numeric score, vectors of the wrong length, NaN or infinite
   score / translation / size / rotation, a non-positive size, a zero quaternion, an infinite
   velocity (NaN velocities are accepted, as the devkit accepts them).
@@ -126,6 +127,19 @@ def _load_json(path: Path, what: str) -> Any:
         ) from None
 
 
+
+
+def check_output_file(path: str | Path) -> Path:
+    """Refuse an export target that is a folder (the export writes one file, atomically).
+
+    Raises:
+        InputError: ``path`` is an existing directory.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise InputError("expected a file to write the export to, got a directory",
+                         file=str(path), field="--out")
+    return path
 
 
 def _split_sample_positions(dataset: Dataset, split: str, tokens: Any) -> tuple[Any, Any, Any]:
@@ -336,6 +350,13 @@ def _read_nusc_slow(path: Path) -> RawSubmission:
                 raise InputError(
                     f"expected a box object, got {type(b).__name__}", file=origin, record=where
                 )
+            if "sample_token" in b and b["sample_token"] != token:
+                raise InputError(
+                    f"expected the box's results key {token!r}, got {b['sample_token']!r:.80}",
+                    file=origin,
+                    record=where,
+                    field="sample_token",
+                )
             for field in ("translation", "size", "rotation", "velocity"):
                 value = b.get(field)
                 if not isinstance(value, list) or not all(_is_number(x) for x in value):
@@ -515,12 +536,13 @@ def write_nusc(
         meta: the ``meta`` block; default a LiDAR-only detector's (:func:`default_meta`).
 
     Raises:
-        InputError: a detection of a sample not in the split.
+        InputError: a detection of a sample not in the split, or ``path`` is a directory.
     """
+    path = check_output_file(path)
     samples = dataset_samples(dataset, split)
     tokens = samples.filter(samples.column("in_split")).column("sample_token").to_pylist()
     data = nusc_bytes(dets, tokens, meta if meta is not None else default_meta("lidar"))
-    return write_bytes_atomic(Path(path), data)
+    return write_bytes_atomic(path, data)
 
 
 # -- categories and image lists ------------------------------------------------------------------
@@ -907,6 +929,7 @@ def write_coco(
     Raises:
         InputError: an image not in the dataset, or a class with no category id.
     """
+    path = check_output_file(path)
     images = camera_images(dataset)
     file_paths = dict(
         zip(
@@ -916,7 +939,7 @@ def write_coco(
         )
     )
     cats = dict(categories) if categories is not None else default_categories(dets.taxonomy)
-    return write_bytes_atomic(Path(path), coco_bytes(dets, file_paths, cats))
+    return write_bytes_atomic(path, coco_bytes(dets, file_paths, cats))
 
 
 def canonical_order(dets: Detections3D | Detections2D, samples: pa.Table) -> NDArrayI64:

@@ -39,9 +39,17 @@ class RegisteredDetector:
         """Version of the detector's profile (part of its cache key)."""
         return int(sim.profiles()[self.name]["version"])
 
-    def params(self, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-        """The detector's parameters (its profile) with ``overrides`` applied."""
-        return sim.profile(self.name, overrides)
+    def params(
+        self, overrides: dict[str, Any] | None = None, *, label: str = "params"
+    ) -> dict[str, Any]:
+        """The detector's parameters (its profile) with ``overrides`` applied.
+
+        Raises:
+            lt3d.detectors.sim.ParameterError: an unknown parameter, or a value of the wrong
+                type or out of range (:func:`lt3d.detectors.sim.check_overrides`); ``label``
+                names how the overrides were given (``--set`` on the command line).
+        """
+        return sim.profile(self.name, overrides, label=label)
 
 
 DETECTORS: dict[str, RegisteredDetector] = {

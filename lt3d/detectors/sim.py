@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from functools import cache
 from importlib import resources
 from typing import Any
@@ -16,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from lt3d.detectors.scene import SceneInputs, scene_seed
+from lt3d.errors import InputError
 from lt3d.geometry.boxes import Boxes3D
 from lt3d.geometry.camera import CameraBatch, project_boxes_to_cameras
 from lt3d.geometry.se3 import quat_from_yaw, yaw_from_quat
@@ -32,13 +34,141 @@ def profiles() -> dict[str, dict[str, Any]]:
     return tomllib.loads(text)
 
 
-def profile(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """A detector's profile with ``overrides`` applied (unknown keys are an error)."""
-    base = dict(profiles()[name])
+class ParameterError(InputError, ValueError):
+    """A bad detector parameter override (an :class:`InputError`, and a ``ValueError``)."""
+
+
+# Bounds of the numeric parameters, by parameter name: (low, high, low excluded). They apply to
+# every number of the parameter (each of a list's, each of a table's). Parameters not named here
+# are finite and >= 0 (sigmas, counts, rates, ranges, pixel sizes).
+_UNIT = (0.0, 1.0, False)
+_BOUNDS: dict[str, tuple[float | None, float | None, bool]] = {
+    # probabilities, fractions and multipliers of a probability
+    "recall": _UNIT,
+    "few_points_factor": _UNIT,
+    "quality": _UNIT,
+    "class_accuracy": _UNIT,
+    "recall_by_visibility": _UNIT,
+    "recall_quality": _UNIT,
+    "confusion": _UNIT,
+    "rare_fp": _UNIT,
+    # divisors and Beta-distribution parameters: strictly positive
+    "recall_range_m": (0.0, None, True),
+    "score_tp": (0.0, None, True),
+    "score_fp": (0.0, None, True),
+    "rare_fp_score": (0.0, None, True),
+    "upscale": (0.0, None, True),
+    "win_stride": (0.0, None, True),
+    # HOG: the pyramid's scale step must grow; the SVM threshold is any margin
+    "scale": (1.0, None, True),
+    "hit_threshold": (None, None, False),
+}
+
+
+def _bounds_text(lo: float | None, hi: float | None, open_lo: bool) -> str:
+    if lo is None and hi is None:
+        return "a finite number"
+    if hi is None:
+        return f"a number {'>' if open_lo else '>='} {lo:g}"
+    return f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}]"
+
+
+def _check_value(value: Any, default: Any, top: str, path: str,
+                 fail: Callable[[str, str, Any], ParameterError]) -> None:
+    """Check ``value`` against the shape and type of the profile's ``default`` (recursively)."""
+    classes = load_taxonomy(TAXONOMY).classes
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise fail(path, "true or false", value)
+    elif isinstance(default, int | float):
+        lo, hi, open_lo = _BOUNDS.get(top, (0.0, None, False))
+        what = _bounds_text(lo, hi, open_lo)
+        if isinstance(default, int):
+            what = what.replace("a number", "an integer")
+            ok_type = isinstance(value, int) and not isinstance(value, bool)
+        else:
+            ok_type = isinstance(value, int | float) and not isinstance(value, bool)
+        if not ok_type or not math.isfinite(value):
+            raise fail(path, what, value)
+        if (lo is not None and (value < lo or (open_lo and value == lo))) or (
+            hi is not None and value > hi
+        ):
+            raise fail(path, what, value)
+    elif isinstance(default, str):
+        if default in classes:
+            if not isinstance(value, str) or value not in classes:
+                raise fail(path, f"a class of {TAXONOMY} ({', '.join(classes)})", value)
+        elif not isinstance(value, str):
+            raise fail(path, "a string", value)
+    elif isinstance(default, list):
+        if default and all(isinstance(d, str) for d in default):  # a selection, e.g. channels
+            if (not isinstance(value, list) or not value
+                    or any(not isinstance(v, str) or v not in default for v in value)):
+                raise fail(path, f"a non-empty list of some of {default}", value)
+        elif default and all(isinstance(d, list) for d in default):  # a list of entries
+            if not isinstance(value, list):
+                raise fail(path, f"a list of entries like {default[0]}", value)
+            for i, v in enumerate(value):
+                _check_value(v, default[0], top, f"{path}[{i}]", fail)
+        else:  # a fixed-length vector
+            if not isinstance(value, list) or len(value) != len(default):
+                raise fail(path, f"a list of {len(default)} values like {default}", value)
+            for i, (v, d) in enumerate(zip(value, default, strict=True)):
+                _check_value(v, d, top, f"{path}[{i}]", fail)
+    elif isinstance(default, dict):
+        if not isinstance(value, dict):
+            raise fail(path, f"a table like {default}", value)
+        class_keys = all(k in classes for k in default)
+        first = next(iter(default.values()))
+        for k, v in value.items():
+            if class_keys and k not in classes:
+                raise fail(f"{path}.{k}", f"a class of {TAXONOMY} as the key", k)
+            if not class_keys and k not in default:
+                raise fail(f"{path}.{k}", f"a key in {sorted(default)}", k)
+            _check_value(v, default.get(k, first), top, f"{path}.{k}", fail)
+
+
+def check_overrides(name: str, overrides: dict[str, Any] | None, *,
+                    label: str = "params") -> None:
+    """Check parameter overrides of detector ``name`` against its profile, before any work.
+
+    Each value must have the type and shape of the profile's value (a number, an integer, a
+    boolean, a class name, a vector of the same length, a table of the same kind of entries)
+    and lie in the parameter's range (probabilities in [0, 1], divisors and Beta parameters
+    > 0, other numbers finite and >= 0).
+
+    Args:
+        name: the detector (a key of :func:`profiles`).
+        overrides: parameter name -> value.
+        label: how the overrides were given, naming the field: ``--set`` gives
+            ``--set recall``, ``params`` gives ``params.recall``.
+
+    Raises:
+        ParameterError: an unknown parameter or a bad value, naming the detector (record) and
+            the field.
+    """
+    base = profiles()[name]
+
+    def field(path: str) -> str:
+        return f"{label} {path}" if label.startswith("-") else f"{label}.{path}"
+
+    def fail(path: str, what: str, got: Any) -> ParameterError:
+        return ParameterError(f"expected {what}, got {got!r:.80}", record=name, field=field(path))
+
     for k, v in (overrides or {}).items():
-        if k not in base:
-            raise ValueError(f"{name}: unknown parameter {k!r}; expected one of {sorted(base)}")
-        base[k] = v
+        if k not in base or k == "version":
+            known = sorted(p for p in base if p != "version")
+            raise ParameterError(f"unknown parameter {k!r}; expected one of {known}",
+                                 record=name, field=field(str(k)))
+        _check_value(v, base[k], k, k, fail)
+
+
+def profile(name: str, overrides: dict[str, Any] | None = None, *,
+            label: str = "params") -> dict[str, Any]:
+    """A detector's profile with ``overrides`` applied (checked by :func:`check_overrides`)."""
+    check_overrides(name, overrides, label=label)
+    base = dict(profiles()[name])
+    base.update(overrides or {})
     return base
 
 

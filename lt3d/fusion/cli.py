@@ -17,7 +17,15 @@ app = typer.Typer(help="Fusion calibration and ablation.", no_args_is_help=True,
                   pretty_exceptions_enable=False)
 
 
+def _check_inputs(store: Path | None, dataset: str, split: str, keys: dict[str, str]) -> None:
+    """Refuse input entries of another dataset or split (option -> key), before any work."""
+    from lt3d.detections.cache import DetectionCache
+    from lt3d.fusion.run import check_entry_matches
 
+    cache = DetectionCache(store)
+    ds = cache.store.open_dataset(dataset)
+    for option, key in keys.items():
+        check_entry_matches(cache.get(key), ds, split, option)
 
 
 def _grid(path: Path | None) -> dict[str, Any] | None:
@@ -49,6 +57,7 @@ def calibrate(
     from lt3d.fusion.calibrate import calibrate as run_calibrate
 
     try:
+        _check_inputs(store, dataset, split, {"lidar": lidar, "camera": camera})
         res = run_calibrate(method, dataset, split, lidar, camera, store, grid=_grid(grid),
                             train_split=train_split)
     except (LT3DError, ValueError) as exc:
@@ -91,6 +100,8 @@ def ablate(
     from lt3d.fusion.ablate import format_grid, format_table, matching_grid
 
     try:
+        _check_inputs(store, dataset, split,
+                      {"lidar": lidar, "camera-2d": camera_2d, "camera-3d": camera_3d})
         rows = run_ablate(dataset, split, lidar, camera_2d, camera_3d, store,
                           train_split=train_split, grid=_grid(grid))
         cells = matching_grid(dataset, split, lidar, camera_2d, camera_3d, store)

@@ -44,6 +44,33 @@ def run_fuse(
     return DetectionCache(store).run(spec, ds, split, compute, notes=notes)
 
 
+def check_entry_matches(entry: CacheEntry, dataset: Dataset, split: str, option: str) -> None:
+    """Refuse an input entry computed on another dataset or split than the one fused.
+
+    Fusing scene by scene, such an entry would give no detection in any scene: an empty (but
+    valid-looking) fused entry.
+
+    Raises:
+        InputError: the entry's manifest ``dataset.name`` or ``split`` differs, naming the key
+            (``--<option>``) and the field.
+    """
+    manifest = entry.manifest
+    got_ds = (manifest.get("dataset") or {}).get("name")
+    if got_ds != dataset.name:
+        raise InputError(
+            f"expected detections of dataset {dataset.name!r} (given to --{option}), got "
+            f"detections of dataset {got_ds!r}",
+            file=str(entry.path / "_manifest.json"), record=entry.key, field="dataset.name",
+        )
+    got_split = manifest.get("split")
+    if got_split != split:
+        raise InputError(
+            f"expected detections of split {split!r} (given to --{option}), got detections of "
+            f"split {got_split!r}; run the detector on {split!r} or fuse --split {got_split}",
+            file=str(entry.path / "_manifest.json"), record=entry.key, field="split",
+        )
+
+
 def fuse_job(
     method: str,
     dataset: str,
@@ -83,6 +110,9 @@ def fuse_job(
         raise InputError(f"expected LiDAR 3D detections, got {lidar_entry.table}",
                          record=lidar_key, field="lidar")
     cam_entry = cache.get(camera_key) if camera_key else None
+    for entry, option in ((lidar_entry, "lidar"), (cam_entry, "camera")):
+        if entry is not None:
+            check_entry_matches(entry, ds, split, option)
     lidar = cache.open(lidar_entry.key)
     camera = cache.open(cam_entry.key) if cam_entry else None
     sensors = ds.read("sensors")

@@ -12,6 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from lt3d.errors import SchemaError
+from lt3d.io import faults
 from lt3d.io.schemas import SCHEMA_VERSION, schema_of
 
 # Fixed writer options: the same table gives the same bytes.
@@ -88,6 +89,7 @@ def write_table(table: pa.Table, path: str | Path, name: str) -> Path:
             use_dictionary=_dictionary_columns(data.schema),
             **_WRITE_OPTS,
         )
+        faults.point("write", path)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -108,6 +110,7 @@ def table_writer(path: str | Path, name: str) -> Iterator[_BatchWriter]:
     try:
         yield writer
         writer.close()
+        faults.point("write", path)
         os.replace(tmp, path)
     finally:
         writer.close()
@@ -140,10 +143,30 @@ class _BatchWriter:
             self._writer = None
 
 
+def _unreadable(path: Path, exc: BaseException) -> SchemaError:
+    """The error of a Parquet file that cannot be read, naming it (not pyarrow's bare text)."""
+    if isinstance(exc, OSError) and exc.errno is not None and exc.strerror:
+        return SchemaError(f"{path}: cannot read the Parquet file: {exc.strerror}")
+    detail = " ".join(str(exc).split()) or type(exc).__name__
+    if "FieldRef" in detail:  # a column the file lacks: not damage
+        return SchemaError(f"{path}: expected the columns asked for, got {detail}")
+    return SchemaError(
+        f"{path}: cannot read the Parquet file (truncated or damaged: {detail}); "
+        "run `lt3d check --deep` or re-run the stage that wrote it"
+    )
+
+
+# What pyarrow raises on a damaged file (ArrowIOError is OSError).
+_READ_ERRORS = (pa.ArrowInvalid, pa.ArrowIOError, OSError)
+
+
 def _check_file(path: Path, name: str) -> None:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such table file")
-    meta = pq.read_schema(path).metadata or {}
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except _READ_ERRORS as exc:
+        raise _unreadable(path, exc) from None
     table_name = meta.get(b"lt3d.table", b"").decode()
     version = meta.get(b"lt3d.schema_version", b"").decode()
     if table_name != name:
@@ -161,11 +184,15 @@ def iter_table(
     """Stream a table written by :func:`write_table` in record batches of ``columns``.
 
     Raises:
-        SchemaError: the file is not a table ``name`` of the current schema version.
+        SchemaError: the file is not a table ``name`` of the current schema version, or it
+            cannot be read (truncated or damaged; the error names the file).
     """
     path = Path(path)
     _check_file(path, name)
-    yield from pq.ParquetFile(path).iter_batches(batch_size=batch_size, columns=columns)
+    try:
+        yield from pq.ParquetFile(path).iter_batches(batch_size=batch_size, columns=columns)
+    except _READ_ERRORS as exc:
+        raise _unreadable(path, exc) from None
 
 
 def read_columns(
@@ -175,10 +202,16 @@ def read_columns(
 
     ``dictionary`` names string columns to read dictionary-encoded (much faster for columns with
     few distinct values, such as tokens repeated over many rows or class names).
+
+    Raises:
+        SchemaError: as :func:`read_table`.
     """
     path = Path(path)
     _check_file(path, name)
-    return pq.read_table(path, columns=columns, read_dictionary=dictionary or None)
+    try:
+        return pq.read_table(path, columns=columns, read_dictionary=dictionary or None)
+    except _READ_ERRORS as exc:
+        raise _unreadable(path, exc) from None
 
 
 def read_table(
@@ -187,12 +220,16 @@ def read_table(
     """Read a Parquet file written by :func:`write_table`, checking its schema and version.
 
     Raises:
-        SchemaError: the file is not a table ``name`` of the current schema version.
+        SchemaError: the file is not a table ``name`` of the current schema version, or it
+            cannot be read (truncated, damaged or unreadable; the error names the file).
         FileNotFoundError: no such file.
     """
     path = Path(path)
     _check_file(path, name)
-    table = pq.read_table(path, columns=columns, filters=filters)
+    try:
+        table = pq.read_table(path, columns=columns, filters=filters)
+    except _READ_ERRORS as exc:
+        raise _unreadable(path, exc) from None
     if columns is None:
         return conform(table, name, origin=str(path))
     return table

@@ -13,6 +13,7 @@ import json
 import os
 import re
 import shutil
+import socket
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -28,6 +29,8 @@ from lt3d.errors import InputError, UnknownName
 from lt3d.io import faults
 from lt3d.io.parquet import read_table
 
+_HOST = socket.gethostname().replace("/", "_")
+_STAGING_RE = re.compile(r"^\..*\.staging-(.+)-([0-9]+)-[0-9a-f]{8}$")
 DATASET_TABLES = ("scenes", "samples", "sensors", "sweeps", "annotations")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
@@ -210,8 +213,38 @@ def commit_dir(staging: Path, final: Path) -> None:
 
 
 def staging_path(final: Path) -> Path:
-    """A fresh staging folder name beside ``final`` (hidden: readers skip dot names)."""
-    return final.with_name(f".{final.name}.staging-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    """A fresh staging folder name beside ``final`` (hidden: readers skip dot names).
+
+    The name holds the writer's host and pid: ``.<name>.staging-<host>-<pid>-<hex>``.
+    """
+    return final.with_name(f".{final.name}.staging-{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def remove_dead_staging(final: Path) -> list[Path]:
+    """Remove staging folders beside ``final`` left by writers of this host that are gone.
+
+    A writer killed before its commit leaves its staging folder; the next writer in the same
+    folder removes it. Folders of other hosts, or of live processes, are left alone.
+    """
+    removed: list[Path] = []
+    if not final.parent.is_dir():
+        return removed
+    for path in final.parent.iterdir():
+        m = _STAGING_RE.search(path.name)
+        if m is None or m.group(1) != _HOST or int(m.group(2)) == os.getpid():
+            continue
+        try:
+            os.kill(int(m.group(2)), 0)
+            continue  # alive
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(path, ignore_errors=True)
+        removed.append(path)
+    return removed
+
+
 
 
 @contextmanager
@@ -227,6 +260,7 @@ def staged_dir(final: Path, *, record: bool = True) -> Iterator[Path]:
         raise InputError("expected a folder (or nothing) to write into, got a file",
                          file=str(final))
     final.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_staging(final)
     staging = staging_path(final)
     staging.mkdir()
     try:

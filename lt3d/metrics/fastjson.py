@@ -18,8 +18,13 @@ rare boxes with a number the fast algorithm cannot round with certainty (more th
 significant digits, subnormals, overflow, near-halfway cases) are re-read exactly: the box's own
 text with Python's ``json``, while its pages are still mapped.
 
+A box's own ``sample_token`` (optional) is compared with its ``results`` key as it is parsed; a
+box whose ``sample_token`` differs (the devkit would match it against that other sample's GT) is
+left to the exact reader, which refuses it naming the box.
+
 Anything the fast path cannot vouch for (malformed JSON, a missing field, a string score, an
-escaped or non-ASCII field name, a string outside ``meta`` that is not ASCII, ...) raises
+escaped or non-ASCII field name, a string outside ``meta`` that is not ASCII, a ``sample_token``
+that is not the results key, ...) raises
 :class:`FastPathError`; the caller re-reads the file with Python's ``json``, which gives the
 exact error or the devkit's value. The fuzz tests check that whatever this reader accepts, Python's
 ``json`` reads the same values from the file.
@@ -81,7 +86,7 @@ _S_DOC, _S_TOP_KEY, _S_TOP_NEXT, _S_RES_KEY, _S_LIST, _S_LIST_NEXT, _S_RES_NEXT,
 # Return codes (negative: the fast path gives up, see _MESSAGES).
 _DONE, _PAUSED, _FULL_BOXES, _FULL_KEYS, _FULL_EXACT = range(5)
 # Field ids of a box; the numbers of a box are stored in this order (13 columns).
-_F_TRANS, _F_SIZE, _F_ROT, _F_VEL, _F_SCORE, _F_NAME, _F_ATTR, _F_OTHER = range(8)
+_F_TRANS, _F_SIZE, _F_ROT, _F_VEL, _F_SCORE, _F_NAME, _F_ATTR, _F_OTHER, _F_TOKEN = range(9)
 _REQUIRED = (1 << _F_TRANS) | (1 << _F_SIZE) | (1 << _F_ROT) | (1 << _F_VEL)
 _REQUIRED |= (1 << _F_SCORE) | (1 << _F_NAME)
 _NCOL = 13
@@ -104,6 +109,7 @@ _W_DET, _W_SCORE_END, _W_NAME_END = (
     _word("detection"), _word("detection_score", True), _word("detection_name", True)
 )
 _W_ATTR, _W_ATTR_END = _word("attribute_name"), _word("attribute_name", True)
+_W_TOKEN, _W_TOKEN_END = _word("sample_token"), _word("sample_token", True)
 _W_INF = _word("Infinity")
 _M32 = np.uint64(0xFFFFFFFF)
 _X01 = np.uint64(0x0101010101010101)
@@ -125,6 +131,7 @@ _MESSAGES = {
     -9: "a string outside meta is not ASCII",
     -10: "nesting too deep",
     -11: "results appears twice",
+    -12: "a box's sample_token is not its results key (or not a plain string)",
 }
 
 
@@ -348,6 +355,8 @@ def _field_id(a: int, s: int, e: int, n: int) -> int:  # pragma: no cover - comp
         return _F_VEL if first == _W_VEL else _F_OTHER
     if ln == 15:
         return _F_SCORE if first == _W_DET and last == _W_SCORE_END else _F_OTHER
+    if ln == 12:
+        return _F_TOKEN if first == _W_TOKEN and last == _W_TOKEN_END else _F_OTHER
     if ln == 14:
         if first == _W_DET and last == _W_NAME_END:
             return _F_NAME
@@ -482,6 +491,24 @@ def _parse(
                     if s_ == EXACT_NEEDED:
                         needs_exact = True
                     vals[row, 12] = v
+                elif f == _F_TOKEN:
+                    # The box's own sample_token must be its results key (the devkit matches a
+                    # box against the GT of its sample_token). Compared as raw bytes; anything
+                    # else (another value, another spelling, not a string) goes to the exact
+                    # reader, which names the box.
+                    if _b(a, j, n) != 34:
+                        err = -12
+                        break
+                    s0 = j + 1
+                    j, fl = _string(a, j, n)
+                    if j < 0:
+                        err = -1
+                        break
+                    kk = st[_NKEYS] - 1
+                    ln = j - 1 - s0
+                    if ln != keys[kk, 1] - keys[kk, 0] or not _same(a, keys[kk, 0], s0, ln):
+                        err = -12
+                        break
                 elif f == _F_NAME or f == _F_ATTR:
                     if _b(a, j, n) != 34:
                         err = -5

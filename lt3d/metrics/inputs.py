@@ -300,8 +300,9 @@ def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Sub
         InputError: malformed file, ``results`` not a mapping, no ``meta``, a split sample
             missing, a sample not in the split, more than ``max_boxes_per_sample`` boxes, an
             unknown class or attribute, NaN in score/translation/size/rotation, a zero-norm
-            quaternion, a non-positive size, a field of the wrong shape. Each names the sample
-            token (and the box as ``token[i]``) and the field.
+            quaternion, a non-positive size, a field of the wrong shape, a box whose
+            ``sample_token`` is not its results key. Each names the sample token (and the box
+            as ``token[i]``) and the field.
     """
     path = str(path)
     try:
@@ -549,6 +550,14 @@ def _load_slow(path: str, split: SplitGT, preset: EvalPreset) -> Submission:
             if not isinstance(b, dict):
                 raise InputError(
                     f"expected a box object, got {type(b).__name__}", file=path, record=where
+                )
+            if "sample_token" in b and b["sample_token"] != token:
+                raise InputError(
+                    f"expected the box's results key {token!r}, got {b['sample_token']!r:.80} "
+                    "(the devkit would score the box against that sample's GT)",
+                    file=path,
+                    record=where,
+                    field="sample_token",
                 )
             for field, (length, arr) in vec.items():
                 v = b.get(field)

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
+from lt3d.errors import InputError
 from lt3d.io.parquet import write_table
 from lt3d.io.schemas import EVAL_THRESHOLDS, threshold_suffix
+from lt3d.io.store import staged_dir
 from lt3d.metrics import breakdowns as bd
 from lt3d.metrics.arith import norm2_array
 from lt3d.metrics.evaluate import EvalResult, tp_errors
@@ -120,44 +119,73 @@ def _arr(v: Any) -> pa.Array:
 BREAKDOWNS = ("confusion", "distance", "visibility", "superclass")
 
 
+def check_output_dir(out_dir: str | Path) -> Path:
+    """Refuse an output folder that an evaluation must not replace; return it as a Path.
+
+    The outputs are committed as a whole folder that replaces ``out_dir`` (so that files of an
+    earlier evaluation, such as its ``breakdown_*.parquet``, never stay beside the new ones).
+    Hence ``out_dir`` must be absent, an empty folder or an earlier evaluation's output (it has
+    ``metrics_summary.json``); a file, or a folder holding anything else, is refused rather than
+    deleted.
+
+    Raises:
+        InputError: ``out_dir`` is a file (or a link), or a non-empty folder that is not an
+            evaluation output.
+    """
+    out = Path(out_dir)
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        got = "a symbolic link" if out.is_symlink() else "a file"
+        raise InputError(
+            f"expected a folder (or nothing) to write the evaluation into, got {got}",
+            file=str(out), field="--out",
+        )
+    if out.is_dir() and not (out / "metrics_summary.json").is_file():
+        try:
+            has_files = next(out.iterdir(), None) is not None
+        except OSError as exc:
+            raise InputError(f"cannot read the output folder: {exc.strerror}",
+                             file=str(out), field="--out") from None
+        if has_files:
+            raise InputError(
+                "expected an empty folder or an earlier evaluation's output (with "
+                "metrics_summary.json), got a folder holding other files; writing the "
+                "evaluation would replace them, so choose another --out",
+                file=str(out), field="--out",
+            )
+    return out
+
+
 def write_evaluation(
     res: EvalResult, split: SplitGT, out_dir: str | Path, breakdowns: tuple[str, ...] = ()
 ) -> dict[str, Path]:
     """Write every output into ``out_dir`` at once: all files appear only if all were written.
 
+    The files are built in a staging folder beside ``out_dir`` that then replaces ``out_dir``
+    as a whole (:func:`lt3d.io.store.staged_dir`): the folder holds exactly this evaluation's
+    files, none of an earlier one. ``out_dir`` must pass :func:`check_output_dir`.
+
     ``breakdowns`` adds ``breakdown_<name>.parquet`` for each of :data:`BREAKDOWNS` named.
     """
-    out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    out = check_output_dir(out_dir)
+    for name in breakdowns:
+        if name not in BREAKDOWNS:
+            raise ValueError(f"unknown breakdown {name!r}; expected one of {BREAKDOWNS}")
+    names: list[str] = []
+    with staged_dir(out) as tmp:
         det, gt = eval_tables(res, split)
-        files = {
-            "metrics_summary.json": tmp / "metrics_summary.json",
-            "metrics_details.parquet": tmp / "metrics_details.parquet",
-            "eval_detections.parquet": tmp / "eval_detections.parquet",
-            "eval_gt.parquet": tmp / "eval_gt.parquet",
-        }
-        files["metrics_summary.json"].write_text(json.dumps(res.summary, indent=2) + "\n")
-        write_table(details_table(res), files["metrics_details.parquet"], "metrics_details")
-        write_table(det, files["eval_detections.parquet"], "eval_detections")
-        write_table(gt, files["eval_gt.parquet"], "eval_gt")
+        (tmp / "metrics_summary.json").write_text(json.dumps(res.summary, indent=2) + "\n")
+        write_table(details_table(res), tmp / "metrics_details.parquet", "metrics_details")
+        write_table(det, tmp / "eval_detections.parquet", "eval_detections")
+        write_table(gt, tmp / "eval_gt.parquet", "eval_gt")
+        names += ["metrics_summary.json", "metrics_details.parquet", "eval_detections.parquet",
+                  "eval_gt.parquet"]
         for name in breakdowns:
-            if name not in BREAKDOWNS:
-                raise ValueError(f"unknown breakdown {name!r}; expected one of {BREAKDOWNS}")
             table = {
                 "confusion": lambda: bd.confusion(res),
                 "distance": lambda: bd.ap_by_distance(res, split),
                 "visibility": lambda: bd.recall_by_visibility(gt),
                 "superclass": lambda: bd.recall_by_superclass(res, gt),
             }[name]()
-            files[f"breakdown_{name}.parquet"] = tmp / f"breakdown_{name}.parquet"
-            write_table(table, files[f"breakdown_{name}.parquet"], f"breakdown_{name}")
-        out.mkdir(exist_ok=True)
-        final = {}
-        for name, path in files.items():
-            os.replace(path, out / name)
-            final[name] = out / name
-        return final
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+            write_table(table, tmp / f"breakdown_{name}.parquet", f"breakdown_{name}")
+            names.append(f"breakdown_{name}.parquet")
+    return {name: out / name for name in names}

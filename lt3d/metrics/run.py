@@ -11,7 +11,7 @@ from lt3d.errors import InputError
 from lt3d.io.store import Store
 from lt3d.metrics.evaluate import EvalResult, evaluate_boxes
 from lt3d.metrics.inputs import boxes_from_detections, load_split_gt, load_submission
-from lt3d.metrics.outputs import write_evaluation
+from lt3d.metrics.outputs import check_output_dir, write_evaluation
 from lt3d.metrics.presets import load_preset
 
 
@@ -28,7 +28,12 @@ def run_evaluate(
 
     ``eval_time`` in the summary is the wall time from reading the submission to the metrics
     (the GT comes from the ingested store, so it is not re-parsed).
+
+    ``out_dir`` is replaced as a whole by the outputs (:func:`~lt3d.metrics.outputs.
+    write_evaluation`): it must be absent, empty or an earlier evaluation's output.
     """
+    if out_dir is not None:
+        check_output_dir(out_dir)  # before the work: a file or a user's folder is refused
     store = store if isinstance(store, Store) else Store(store)
     ds = store.open_dataset(dataset)
     p = load_preset(preset)

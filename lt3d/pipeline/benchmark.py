@@ -44,8 +44,11 @@ def method_kind(method: str) -> str:
     return resolve_params(method).method
 
 
-def plan(cfg: BenchmarkConfig, run_id: str = "") -> list[Step]:
-    """The steps of a benchmark, in an order that respects their dependencies."""
+def plan(cfg: BenchmarkConfig, run_id: str = "", force: Sequence[str] = ()) -> list[Step]:
+    """The steps of a benchmark, in an order that respects their dependencies.
+
+    ``force``: stages or steps to recompute even when their artifacts are stored.
+    """
     common = {"_config": cfg.name}
     steps = [Step("ingest", "ingest", {}, {**common, "dataset": cfg.dataset.name,
                                            "source": cfg.dataset.source.model_dump(mode="json")})]
@@ -100,7 +103,31 @@ def plan(cfg: BenchmarkConfig, run_id: str = "") -> list[Step]:
         report_needs["ablation"] = "ablate"
     if cfg.report.enabled:
         steps.append(Step("report", "report", report_needs, {**common, "run_id": run_id}))
-    return steps
+    return _forced(steps, force)
+
+
+def _forced(steps: list[Step], force: Sequence[str]) -> list[Step]:
+    """Mark the steps named in ``force`` (a stage, a slot, a slot prefix, or ``all``).
+
+    A forced step recomputes its artifact even when it is stored (``_force`` is read by the
+    stage functions and is part of no key).
+
+    Raises:
+        LT3DError: a name that matches no step.
+    """
+    if not force:
+        return steps
+    out = list(steps)
+    for name in force:
+        hits = [i for i, s in enumerate(out) if name in ("all", s.stage, s.slot)
+                or s.slot.startswith(f"{name}:")]
+        if not hits:
+            raise LT3DError(f"--force {name}: expected a stage, a step or 'all'; the plan has "
+                            f"stages {sorted({s.stage for s in steps})} and steps "
+                            f"{[s.slot for s in steps]}")
+        for i in hits:
+            out[i] = replace(out[i], params={**out[i].params, "_force": True})
+    return out
 
 
 def group_by_stage(steps: Sequence[Step]) -> list[tuple[str, list[Step]]]:
@@ -127,19 +154,21 @@ class BenchmarkRun:
     run_id: str
     results: dict[str, StageResult] = field(default_factory=dict)
     started: float = field(default_factory=time.perf_counter)
+    force: tuple[str, ...] = ()
 
     @classmethod
-    def start(cls, cfg: BenchmarkConfig, store: Store, run_id: str | None = None
-              ) -> BenchmarkRun:
-        """Register a new run (status ``running``)."""
-        run = cls(cfg, store, run_id or new_run_id())
+    def start(cls, cfg: BenchmarkConfig, store: Store, run_id: str | None = None,
+              force: Sequence[str] = ()) -> BenchmarkRun:
+        """Register a new run (status ``running``); ``force``: stages or steps to recompute."""
+        plan(cfg, "", force)  # an unknown --force name fails before the run is registered
+        run = cls(cfg, store, run_id or new_run_id(), force=tuple(force))
         Registry(store).start_run(run.run_id, cfg.name, cfg.config_hash(), cfg.canonical_json())
         log.info("run %s: config %s (%s)", run.run_id, cfg.name, cfg.config_hash())
         return run
 
     def steps(self) -> list[Step]:
         """The plan of this run."""
-        return plan(self.cfg, self.run_id)
+        return plan(self.cfg, self.run_id, self.force)
 
     def record(self, result: StageResult) -> None:
         """Record a stage result (and, for an evaluation, its metrics)."""
@@ -245,10 +274,15 @@ def run_steps(run: BenchmarkRun, steps: Sequence[Step], *,
 
 def run_benchmark(cfg: BenchmarkConfig, store: Store | str | Path | None = None, *,
                   scene_map: SceneMap | None = None,
-                  on_result: Callable[[StageResult], None] | None = None) -> BenchmarkRun:
-    """Run a whole benchmark in this process (no Prefect); return the finished run."""
+                  on_result: Callable[[StageResult], None] | None = None,
+                  force: Sequence[str] = ()) -> BenchmarkRun:
+    """Run a whole benchmark in this process (no Prefect); return the finished run.
+
+    ``force``: stages or steps (``calibrate``, ``detect:lidar:mini_val``, ``all``) recomputed
+    even when their artifacts are stored.
+    """
     st = store if isinstance(store, Store) else Store(store)
-    run = BenchmarkRun.start(cfg, st)
+    run = BenchmarkRun.start(cfg, st, force=force)
     try:
         run_steps(run, run.steps(), scene_map=scene_map, on_result=on_result)
     except BaseException as exc:

@@ -34,6 +34,7 @@ import pyarrow as pa
 import lt3d
 from lt3d.detections.cache import DetectionCache, canonical_json
 from lt3d.errors import InputError, LT3DError
+from lt3d.io import faults
 from lt3d.io.schemas import SCHEMA_VERSION
 from lt3d.io.store import Store, staged_dir, write_json_atomic, write_manifest
 
@@ -674,6 +675,7 @@ def run_step(step: Step, upstream: Upstream, store: Store, *,
     fn = STAGES.get(step.stage)
     if fn is None:
         raise LT3DError(f"unknown stage {step.stage!r}; expected one of {sorted(STAGES)}")
+    faults.SLOT[0] = step.slot
     result = fn(step, {role: upstream[slot] for role, slot in step.needs.items()}, store)
     if fanned_out and result.status.startswith("resumed"):
         result = replace(result, status="computed")

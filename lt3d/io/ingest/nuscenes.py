@@ -6,7 +6,9 @@ in record batches into validated Parquet writers. No Python object per record is
 DuckDB runs under a memory limit with spilling to the staging folder.
 
 Validation (each failure names the file, the record token and the field; nothing is committed):
-malformed JSON, a missing table, a required field missing, a duplicate token, a dangling
+malformed JSON (a table file must be exactly one JSON array of objects: a file cut short, even at
+a record boundary, or with anything but whitespace after the array is refused, with the byte
+offset), a missing table, a required field missing, a duplicate token, a dangling
 reference that a record needs (sample -> scene, sample_data -> sample / ego_pose /
 calibrated_sensor, calibrated_sensor -> sensor, sample_annotation -> sample / instance /
 visibility / attribute, instance -> category, scene -> log), NaN or infinite numbers, vectors of
@@ -262,7 +264,7 @@ class _Reader:
         try:
             cur.execute(
                 f"create table {table} as select * from read_json($path, format='array', "
-                f"columns={{{cols}}}, maximum_object_size=268435456)"
+                f"records='true', columns={{{cols}}}, maximum_object_size=268435456)"
                 + (f" where {where}" if where else ""),
                 {"path": str(path)},
             )
@@ -270,6 +272,7 @@ class _Reader:
             raise self._diagnose(path, exc) from None
         finally:
             cur.close()
+        check_array_end(path)
 
     def load_all(self, sweeps: bool) -> None:
         """Load and check every table, two at a time; raise the first error in table order."""
@@ -286,12 +289,16 @@ class _Reader:
     @staticmethod
     def _diagnose(path: Path, exc: Exception) -> InputError:
         """Turn a DuckDB read failure into a precise error (slow path, errors only)."""
-        text = path.read_text(errors="replace")
+        try:
+            text = path.read_text(errors="replace")
+        except OSError as oexc:
+            return InputError(f"cannot read table: {oexc.strerror}", file=str(path))
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as jexc:
             return InputError(
-                f"malformed JSON at line {jexc.lineno} column {jexc.colno}: {jexc.msg}",
+                f"malformed JSON at line {jexc.lineno} column {jexc.colno} (character "
+                f"{jexc.pos}): {jexc.msg}",
                 file=str(path),
             )
         if not isinstance(doc, list):
@@ -466,6 +473,50 @@ class _Reader:
             if n:
                 counts[f"{table}.{col}"] = n
         return counts
+
+
+_JSON_WS = b" \t\n\r"
+
+
+def check_array_end(path: Path, chunk: int = 4096) -> None:
+    """Check that a JSON table file ends with the ``]`` closing its array (then only whitespace).
+
+    DuckDB's ``read_json(format='array')`` refuses malformed records and anything after the
+    closing bracket, but it reads a file cut after a record's comma (``[{...},{...},``), or an
+    empty file, as a shorter table. This check closes that hole by reading only the file's last
+    bytes, so it costs nothing on large tables.
+
+    Raises:
+        InputError: the file is empty (or only whitespace), or its last non-whitespace byte is
+            not ``]``; the error gives the byte offset where the document breaks off.
+    """
+    try:
+        with path.open("rb") as f:
+            end = f.seek(0, os.SEEK_END)
+            pos = end
+            while pos > 0:
+                start = max(0, pos - chunk)
+                f.seek(start)
+                tail = f.read(pos - start).rstrip(_JSON_WS)
+                if tail:
+                    last = tail[-1:]
+                    offset = start + len(tail) - 1
+                    break
+                pos = start
+            else:
+                raise InputError(
+                    "expected one JSON array of records, got an empty file", file=str(path)
+                )
+    except OSError as exc:
+        raise InputError(f"cannot read table: {exc.strerror}", file=str(path)) from None
+    if last != b"]":
+        shown = last.decode("latin-1")
+        raise InputError(
+            f"expected one JSON array of records closed by ']', got a document that breaks "
+            f"off at byte {offset} (of {end}) with {shown!r}: the file is truncated"
+            + ("" if last in b",{[" else " or has something after its array"),
+            file=str(path),
+        )
 
 
 def _ingest_sql_link(table: str, col: str, target: str, alias: str) -> str:

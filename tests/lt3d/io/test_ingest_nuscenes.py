@@ -132,8 +132,11 @@ def test_deterministic_bytes(tmp_path: Path, nusc_tables: Callable[[], Tables]) 
     a = ingest_nuscenes(root, "v1.0-mini", tmp_path / "a")
     b = ingest_nuscenes(root, "v1.0-mini", tmp_path / "b")
     assert a.fingerprint == b.fingerprint
-    for f in sorted(a.path.iterdir()):
-        assert f.read_bytes() == (b.path / f.name).read_bytes(), f.name
+    files = sorted(a.path.iterdir())
+    assert [f.name for f in files if f.name.startswith(".")] == [".files.json"]  # times inside
+    for f in files:
+        if not f.name.startswith("."):
+            assert f.read_bytes() == (b.path / f.name).read_bytes(), f.name
 
 
 def test_reingest_replaces_and_failure_keeps_old(

@@ -84,7 +84,8 @@ def test_accepted_like_the_devkit(tmp_path: Path, mini: tuple[Path, list[str]]) 
     res = run_evaluate(_write(tmp_path / "s.json", doc), "mini", "mini_val", "nuscenes",
                        tmp_path / "out", store)
     assert math.isfinite(res.summary["nd_score"])
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()
+                  if not p.name.startswith(".")) == [
         "eval_detections.parquet", "eval_gt.parquet", "metrics_details.parquet",
         "metrics_summary.json"]
 

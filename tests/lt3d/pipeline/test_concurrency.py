@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from lt3d.errors import LT3DError
 from lt3d.io.store import Store
 from lt3d.pipeline.benchmark import run_benchmark
 from lt3d.pipeline.maintenance import scan
@@ -122,3 +123,15 @@ def part_split(store: Path, part: Path) -> str:
     """The split of the detection entry holding ``part``."""
     manifest = json.loads((part.parent.parent / "_manifest.json").read_text())
     return str(manifest["split"])
+
+
+def test_force_recomputes_the_named_stages_only(reference: Path, tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    with pytest.raises(LT3DError, match=r"--force calibration: expected a stage, a step"):
+        run_benchmark(small_config(), Store(store), force=["calibration"])
+    run = run_benchmark(small_config(), Store(store),
+                        force=["calibrate", "detect:lidar:mini_val"])
+    computed = {slot for slot, r in run.results.items() if r.status == "computed"}
+    assert computed == {"calibrate:mmlf", "detect:lidar:mini_val"}
+    assert artifact_digests(store) == artifact_digests(reference)  # the same bytes again
