@@ -85,6 +85,9 @@ def _mount_pipeline() -> None:
     app.command("benchmark")(pipeline_cli.benchmark)
     app.command("serve")(pipeline_cli.serve)
     app.add_typer(pipeline_cli.runs_app, name="runs")
+    from lt3d.pipeline.store_cli import gc
+
+    app.command("gc")(gc)
 
 
 _mount_pipeline()
@@ -299,6 +302,8 @@ def detect(
     key_out: Annotated[
         Path | None, typer.Option(help="Also write the cache key to this file.")
     ] = None,
+    force: Annotated[bool, typer.Option(
+        "--force", help="Recompute even when the result is stored.")] = False,
 ) -> None:
     """Run a detector over a split into the detection cache (scene by scene, resumable)."""
     from rich.progress import Progress
@@ -325,7 +330,7 @@ def detect(
             task = progress.add_task(f"{detector} on {dataset}/{split}", total=n)
             entry = run_detector(detector, dataset, split, store, seed=seed,
                                  overrides=overrides,
-                                 on_scene=lambda _s: progress.advance(task))
+                                 on_scene=lambda _s: progress.advance(task), force=force)
     except (LT3DError, ValueError) as exc:
         raise _fail(exc) from None
     label = " (SIMULATED)" if reg.simulated else ""
@@ -380,12 +385,14 @@ def fuse(
     ] = None,
     store: StoreOpt = None,
     key_out: Annotated[Path | None, typer.Option(help="Write the fused key here.")] = None,
+    force: Annotated[bool, typer.Option(
+        "--force", help="Recompute even when the result is stored.")] = False,
 ) -> None:
     """Fuse cached LiDAR detections with camera detections into a new cache entry."""
     from lt3d.fusion.run import run_fuse
 
     try:
-        entry = run_fuse(method, dataset, split, lidar, camera, store)
+        entry = run_fuse(method, dataset, split, lidar, camera, store, force=force)
     except (LT3DError, ValueError) as exc:
         raise _fail(exc) from None
     console.print(f"fused-{method}: {entry.status}, key {entry.key}, {entry.rows} rows")

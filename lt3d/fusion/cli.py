@@ -52,6 +52,8 @@ def calibrate(
     ] = None,
     store: StoreOpt = None,
     key_out: Annotated[Path | None, typer.Option(help="Write the artifact's key here.")] = None,
+    force: Annotated[bool, typer.Option(
+        "--force", help="Recompute even when the result is stored.")] = False,
 ) -> None:
     """Tune a late-fusion method's per-class parameters greedily on a split."""
     from lt3d.fusion.calibrate import calibrate as run_calibrate
@@ -59,7 +61,7 @@ def calibrate(
     try:
         _check_inputs(store, dataset, split, {"lidar": lidar, "camera": camera})
         res = run_calibrate(method, dataset, split, lidar, camera, store, grid=_grid(grid),
-                            train_split=train_split)
+                            train_split=train_split, force=force)
     except (LT3DError, ValueError) as exc:
         raise _fail(exc) from None
     a = res.artifact

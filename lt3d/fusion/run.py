@@ -26,6 +26,7 @@ def run_fuse(
     *,
     params: dict[str, Any] | None = None,
     calibration: str | None = None,
+    force: bool = False,
 ) -> CacheEntry:
     """Fuse the LiDAR entry ``lidar_key`` with the camera entry ``camera_key`` by ``method``.
 
@@ -41,7 +42,7 @@ def run_fuse(
     store = store if isinstance(store, Store) else Store(store)
     spec, ds, split, compute, notes = fuse_job(method, dataset, split, lidar_key, camera_key,
                                                store, params=params, calibration=calibration)
-    return DetectionCache(store).run(spec, ds, split, compute, notes=notes)
+    return DetectionCache(store).run(spec, ds, split, compute, notes=notes, force=force)
 
 
 def check_entry_matches(entry: CacheEntry, dataset: Dataset, split: str, option: str) -> None:

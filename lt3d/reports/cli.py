@@ -125,14 +125,33 @@ def sql(
 def check(
     store: StoreOpt = None,
     max_rows: Annotated[int, typer.Option(help="Offending rows to print per check.")] = 5,
+    deep: Annotated[bool, typer.Option(
+        "--deep", help="Hash every file of every artifact (default: sizes, and the hash of "
+                       "files whose size or time changed).")] = False,
 ) -> None:
-    """Run every sql/checks/*.sql query; exit 1 if any returns rows."""
+    """Check the store's artifacts against their file records and run every sql/checks/*.sql.
+
+    Exits 1 if an artifact is damaged, an interrupted writer left debris, or a check returns
+    rows.
+    """
+    from lt3d.io.store import Store
+    from lt3d.pipeline.maintenance import scan
+    from lt3d.pipeline.store_cli import findings_table
     from lt3d.reports.duck import run_checks
 
     try:
+        findings = scan(Store(store), deep=deep)
         results = run_checks(store)
     except LT3DError as exc:
         raise _fail(exc) from None
+    if findings:
+        console.print(findings_table(findings, f"[bold red]FAIL[/] integrity: "
+                                     f"{len(findings)} damaged or left-over item(s)"))
+        console.print("a re-run recomputes a damaged artifact; `lt3d gc` removes damaged ones "
+                      "and debris, `lt3d detections rm KEY` one entry")
+    else:
+        console.print(f"[green]pass[/] integrity{' (deep)' if deep else ''}: every artifact "
+                      "matches its file record")
     for r in results:
         mark = "[green]pass[/]" if r.passed else "[bold red]FAIL[/]"
         console.print(f"{mark} {r.name}: {r.num_rows} rows")
@@ -141,6 +160,7 @@ def check(
     failed = [r.name for r in results if not r.passed]
     if failed:
         console.print(f"{len(failed)} of {len(results)} checks failed: {', '.join(failed)}")
+    if failed or findings:
         raise typer.Exit(code=1)
     console.print(f"all {len(results)} checks passed")
 

@@ -789,7 +789,8 @@ def write_report(store: Store | str | Path | None, run_id: str, out_dir: str | P
     names = [b.name for s in sections for b in s.blocks if isinstance(b, Image)]
     if len(set(names)) != len(names):
         raise ValueError(f"figure names: expected unique names, got {names}")
-    with staged_dir(out) as tmp:
+    # one writer per report folder (``lt3d gc`` leaves a held folder's staging alone)
+    with st.lock("report", out.name), staged_dir(out) as tmp:
         (tmp / "figures").mkdir(parents=True)
         for s in sections:
             for b in s.blocks:

@@ -135,3 +135,64 @@ def test_force_recomputes_the_named_stages_only(reference: Path, tmp_path: Path)
     computed = {slot for slot, r in run.results.items() if r.status == "computed"}
     assert computed == {"calibrate:mmlf", "detect:lidar:mini_val"}
     assert artifact_digests(store) == artifact_digests(reference)  # the same bytes again
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "LT3D_LOG_LEVEL": "WARNING", "COLUMNS": "200"}
+    return subprocess.run([sys.executable, "-m", "lt3d", *args], env=env, text=True,
+                          capture_output=True, timeout=600, check=False)
+
+
+def test_check_lists_damage_and_debris_and_gc_removes_them(reference: Path,
+                                                           tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    part = sorted((store / "detections").glob("sim-lidar-*/scene=*/part.parquet"))[0]
+    damaged = part.parent.parent.name
+    part.write_bytes(part.read_bytes()[:100])
+    partial = store / "detections" / "sim-lidar-0123456789abcdef.partial"
+    (partial / "scene=x").mkdir(parents=True)
+    staging = store / "evaluations" / ".lt3d-0123456789abcdef.staging-otherhost-1-0badc0de"
+    staging.mkdir()
+    tmp_file = store / "calibration" / ".mmlf-x.json.tmp-1-0badc0de"
+    tmp_file.write_text("{")
+
+    res = _cli("check", "--store", str(store))
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "FAIL integrity: 4 damaged or left-over item(s)" in res.stdout, res.stdout
+    assert damaged in res.stdout and "sim-lidar-0123456789abcdef" in res.stdout
+
+    res = _cli("gc", "--store", str(store), "--dry-run")
+    assert res.returncode == 0 and "would remove 4 item(s)" in res.stdout, res.stdout
+    assert part.parent.parent.is_dir() and partial.is_dir() and tmp_file.is_file()
+
+    res = _cli("gc", "--store", str(store))
+    assert res.returncode == 0 and "removed 4 item(s)" in res.stdout, res.stdout
+    assert not (store / "detections" / damaged).exists()
+    assert not partial.exists() and not staging.exists() and not tmp_file.exists()
+    res = _cli("check", "--store", str(store), "--deep")
+    assert "pass integrity (deep)" in res.stdout, res.stdout
+
+    # an entry no run refers to is kept by default and removed with --unreferenced
+    res = _cli("detect", "sim-lidar", "--dataset", "small", "--split", "mini_val", "--seed", "5",
+               "--store", str(store))
+    assert res.returncode == 0, res.stderr
+    key = res.stdout.split("key ")[1].split(",")[0]
+    res = _cli("gc", "--store", str(store))
+    assert "1 unreferenced artifact(s) kept" in res.stdout, res.stdout
+    res = _cli("gc", "--store", str(store), "--unreferenced")
+    assert res.returncode == 0 and key in res.stdout, res.stdout
+    assert not (store / "detections" / key).exists()
+    assert (store / "datasets" / "small").is_dir()  # referenced: kept
+
+
+def test_detect_force_recomputes_the_same_bytes(reference: Path, tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    args = ("detect", "sim-lidar", "--dataset", "small", "--split", "mini_val",
+            "--store", str(store))
+    first = _cli(*args)
+    assert first.returncode == 0 and ": cached, key " in first.stdout, first.stdout
+    forced = _cli(*args, "--force")
+    assert forced.returncode == 0 and ": computed, key " in forced.stdout, forced.stdout
+    assert artifact_digests(store) == artifact_digests(reference)
