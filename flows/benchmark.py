@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from prefect import flow, get_run_logger
@@ -47,16 +49,18 @@ def benchmark_flow(
     config_text: str | None = None,
     dask_address: str | None = None,
     run_id: str | None = None,
+    force: list[str] | None = None,
 ) -> str:
     """Run a benchmark config (a shipped name or a TOML path); return the run id.
 
     ``config_text`` (the TOML itself) wins over ``config`` when given, so a deployment runs
     the config as it was when served. ``dask_address`` fans ingestion, detection and fusion out
     per scene on that Dask scheduler (the workers must share the store's file system).
+    ``force`` names stages or steps to recompute even when stored (``lt3d benchmark --force``).
     """
     logger = get_run_logger()
     cfg = parse_config(config_text, config) if config_text else load_config(config)
-    run = BenchmarkRun.start(cfg, Store(store), run_id)
+    run = BenchmarkRun.start(cfg, Store(store), run_id, force=force or ())
     logger.info("run %s of %s (%s)", run.run_id, cfg.name, cfg.config_hash())
     try:
         for stage, steps in group_by_stage(run.steps()):
@@ -74,3 +78,28 @@ def benchmark_flow(
     for row in run.table():
         logger.info("%s", row)
     return run.run_id
+
+
+@contextmanager
+def using_api(url: str) -> Iterator[None]:
+    """Prefect talks to the API at ``url`` in this block.
+
+    Also when Prefect read its settings before ``PREFECT_API_URL`` was set (imported earlier).
+    """
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    with temporary_settings(updates={PREFECT_API_URL: url}):
+        yield
+
+
+def flush_to_api(timeout_s: float = 10.0) -> None:
+    """Send the logs and events Prefect still queues, before a temporary server stops.
+
+    Prefect drains them at interpreter exit; a server lt3d stops earlier would leave them
+    failing (``--- Error logging to API ---``).
+    """
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+
+    for worker in (APILogWorker, EventsWorker):
+        worker.drain_all(timeout=timeout_s)

@@ -316,6 +316,33 @@ def case_fuse_chmod_read_only(w: World, tmp: Path) -> Case:
                 [str(store), "Permission denied"], store, wrapper=wrapper)
 
 
+def case_benchmark_chmod_read_only(w: World, tmp: Path) -> Case:
+    """9: a benchmark on a store made read-only (the run cannot even be registered)."""
+    case = case_fuse_chmod_read_only(w, tmp)
+    config = tmp / "tiny.toml"
+    config.write_text(_TINY_BENCHMARK)
+    return Case(["benchmark", config, "--store", case.store, "--no-prefect"],
+                [str(case.store), "Permission denied"], case.store, wrapper=case.wrapper)
+
+
+_TINY_BENCHMARK = """
+name = "tiny"
+[dataset]
+name = "tiny"
+source = { kind = "synth", scenes = 4, samples_per_scene = 2, seed = 3 }
+[splits]
+calibrate = "mini_train"
+evaluate = "mini_val"
+[detectors]
+lidar = { name = "sim-lidar" }
+[fusion]
+methods = ["lidar-only"]
+calibrate = []
+[evaluation]
+presets = ["lt3d"]
+"""
+
+
 def _without_dac_override(store: Path) -> list[str] | None:
     """For root: a ``setpriv`` prefix dropping the capability that ignores file modes.
 
@@ -370,6 +397,7 @@ CASES: dict[str, Callable[[World, Path], Case]] = {
     "7-import-sample-token-mismatch": case_import_sample_token,
     "8-fuse-entries-of-another-split": case_fuse_other_split,
     "9-fuse-chmod-read-only-store": case_fuse_chmod_read_only,
+    "9-benchmark-chmod-read-only-store": case_benchmark_chmod_read_only,
     "9-fuse-read-only-file-system": case_fuse_read_only_fs,
     "9-oserror-file-where-folder-expected": case_oserror_file_for_folder,
     "9-oserror-disk-full": case_oserror_disk_full,

@@ -275,14 +275,14 @@ def run_steps(run: BenchmarkRun, steps: Sequence[Step], *,
 def run_benchmark(cfg: BenchmarkConfig, store: Store | str | Path | None = None, *,
                   scene_map: SceneMap | None = None,
                   on_result: Callable[[StageResult], None] | None = None,
-                  force: Sequence[str] = ()) -> BenchmarkRun:
+                  force: Sequence[str] = (), run_id: str | None = None) -> BenchmarkRun:
     """Run a whole benchmark in this process (no Prefect); return the finished run.
 
     ``force``: stages or steps (``calibrate``, ``detect:lidar:mini_val``, ``all``) recomputed
-    even when their artifacts are stored.
+    even when their artifacts are stored. ``run_id``: the id to register the run under.
     """
     st = store if isinstance(store, Store) else Store(store)
-    run = BenchmarkRun.start(cfg, st, force=force)
+    run = BenchmarkRun.start(cfg, st, run_id, force=force)
     try:
         run_steps(run, run.steps(), scene_map=scene_map, on_result=on_result)
     except BaseException as exc:

@@ -66,7 +66,7 @@ def stage_table(stages: list[dict[str, Any]], title: str) -> Table:
 
 
 @contextmanager
-def _progress(total: int) -> Iterator[None]:
+def _progress(total: int) -> Iterator[Progress]:
     """A progress bar over the plan's steps, fed by the run's stage records."""
     from lt3d.pipeline import benchmark as bm
     from lt3d.pipeline import stages
@@ -89,10 +89,37 @@ def _progress(total: int) -> Iterator[None]:
     stages.SCENE_PROGRESS.append(on_scene)
     try:
         with progress:
-            yield
+            yield progress
     finally:
         bm.LISTENERS.remove(on_result)
         stages.SCENE_PROGRESS.remove(on_scene)
+
+
+@contextmanager
+def _prefect_api(no_prefect: bool) -> Iterator[None]:
+    """A temporary local Prefect server for the block, unless ``PREFECT_API_URL`` names one.
+
+    lt3d starts it (not Prefect's own temporary server): one server for all processes (Dask
+    workers report to the same API), in its own session, so that a Ctrl-C reaches lt3d only
+    and lt3d stops the server last. Logs and events still queued are sent before it stops.
+    """
+    if no_prefect or os.environ.get("PREFECT_API_URL"):
+        yield
+        return
+    from lt3d.runtime import local_prefect_server
+
+    with local_prefect_server(Path(os.environ["PREFECT_HOME"]) / "server") as url:
+        os.environ["PREFECT_API_URL"] = url  # for the processes started from here (Dask)
+        try:
+            from flows.benchmark import flush_to_api, using_api
+
+            with using_api(url):
+                try:
+                    yield
+                finally:
+                    flush_to_api()
+        finally:
+            os.environ.pop("PREFECT_API_URL", None)
 
 
 @contextmanager
@@ -103,22 +130,11 @@ def _dask(task_runner: str, workers: int, address: str | None) -> Iterator[str |
             raise LT3DError("--dask-address needs --task-runner dask")
         yield None
         return
-    from contextlib import ExitStack
-
-    from lt3d.runtime import local_prefect_server
-
-    with ExitStack() as stack:
-        if not os.environ.get("PREFECT_API_URL"):
-            # Tasks on Dask workers report to the Prefect API: one server for all processes
-            # (else each worker would start its own temporary one).
-            url = stack.enter_context(local_prefect_server(
-                Path(os.environ["PREFECT_HOME"]) / "server"))
-            os.environ["PREFECT_API_URL"] = url
-            stack.callback(os.environ.pop, "PREFECT_API_URL", None)
-        if address:
-            yield address
-            return
-        yield stack.enter_context(_local_cluster(workers))
+    if address:
+        yield address
+        return
+    with _local_cluster(workers) as scheduler:
+        yield scheduler
 
 
 @contextmanager
@@ -144,40 +160,67 @@ def benchmark(
     dask_address: Annotated[str | None, typer.Option(
         help="An existing Dask scheduler (tcp://host:8786); its workers must see the store."
     )] = None,
+    force: Annotated[list[str] | None, typer.Option(
+        "--force", help="Recompute a stage (detect), a step (detect:lidar:mini_val) or all, "
+                        "even when stored. Repeatable.")] = None,
 ) -> None:
-    """Run a benchmark config: ingest, detect, calibrate, fuse, evaluate, report."""
+    """Run a benchmark config: ingest, detect, calibrate, fuse, evaluate, report.
+
+    Ctrl-C (SIGINT) or SIGTERM stops the run at once: one line on stderr, the run recorded as
+    ``interrupted``, the temporary Prefect server stopped, exit status 130 (143); finished
+    stages are kept and the same command resumes (see :class:`lt3d.runtime.Interruptible`).
+    """
     from lt3d.config import load_config
     from lt3d.io.store import Store
     from lt3d.pipeline.benchmark import plan
-    from lt3d.pipeline.registry import Registry
-    from lt3d.runtime import configure_prefect
+    from lt3d.pipeline.registry import Registry, new_run_id
+    from lt3d.runtime import Interruptible, configure_prefect
 
     st = Store(store)
-    try:
+    forced = tuple(force or ())
+    run_id = new_run_id()
+    guard = Interruptible(lambda sig: _interrupted_line(run_id, sig))
+    guard.records.append(lambda sig: Registry(st).finish_run(
+        run_id, "interrupted", error=f"interrupted by {sig}"))
+
+    def body() -> None:
         cfg = load_config(config)
+        plan(cfg, "", forced)  # an unknown --force name is an error before anything runs
         if task_runner not in ("threads", "dask"):
             raise LT3DError(f"expected --task-runner threads or dask, got {task_runner!r}")
         if no_prefect and task_runner == "dask":
             raise LT3DError("--task-runner dask runs through Prefect; drop --no-prefect")
-        t0 = time.perf_counter()
         if not no_prefect:
             configure_prefect(st.root)
-        with _progress(len(plan(cfg))), _dask(task_runner, workers, dask_address) as addr:
+        with _progress(len(plan(cfg))) as progress, _prefect_api(no_prefect), \
+                _dask(task_runner, workers, dask_address) as addr:
+            guard.displays.append(progress.stop)
             if no_prefect:
                 from lt3d.pipeline.benchmark import run_benchmark
 
-                run_id = run_benchmark(cfg, st).run_id
+                run_benchmark(cfg, st, run_id=run_id, force=forced)
             else:
                 from flows.benchmark import benchmark_flow
 
                 # Workers may run elsewhere: hand them the store as an absolute path.
-                run_id = benchmark_flow(config=str(config), store=str(st.root.resolve()),
-                                        dask_address=addr)
+                benchmark_flow(config=str(config), store=str(st.root.resolve()),
+                               dask_address=addr, run_id=run_id, force=list(forced))
+
+    try:
+        t0 = time.perf_counter()
+        guard.run(body)
         wall = time.perf_counter() - t0
         info = Registry(st).run(run_id)
     except LT3DError as exc:
         raise _fail(exc) from None
     _print_run(info, st, wall)
+
+
+def _interrupted_line(run_id: str, sig: str) -> str:
+    """The one line an interrupted ``lt3d benchmark`` prints."""
+    how = "interrupted" if sig == "SIGINT" else f"interrupted ({sig})"
+    return (f"{how}: run {run_id} stopped; finished stages are kept, re-run the same command "
+            "to resume")
 
 
 def _rows(info: dict[str, Any], st: Any) -> list[dict[str, Any]]:

@@ -14,7 +14,7 @@ create table if not exists runs (
     detector_keys varchar,               -- JSON {role: cache key}
     started_at    timestamptz not null,
     ended_at      timestamptz,
-    status        varchar not null,      -- running | completed | failed
+    status        varchar not null,      -- running | completed | failed | interrupted
     error         varchar,
     report_path   varchar
 );

@@ -18,6 +18,7 @@ import pytest
 from typer.testing import CliRunner
 
 from lt3d.cli import app as main_app
+from lt3d.io.integrity import record_files
 from lt3d.reports.duck import CheckResult, check_files, run_checks
 
 runner = CliRunner()
@@ -30,10 +31,16 @@ def _first_part(entry: Path) -> Path:
 
 
 def _plant(entry: Path, rows: pa.Table) -> None:
-    """Write ``rows`` as an extra scene file of a cache entry (bypassing the schema checks)."""
+    """Write ``rows`` as an extra scene file of a cache entry (bypassing the schema checks).
+
+    The entry's file record is written again, as by a (buggy) writer that committed the rows:
+    the data checks are about what committed artifacts hold (damage is `lt3d check`'s other
+    half, tested in tests/lt3d/pipeline/test_concurrency.py).
+    """
     folder = entry / "scene=planted"
     folder.mkdir()
     pq.write_table(rows, folder / "part.parquet")
+    record_files(entry)
 
 
 def _set(table: pa.Table, column: str, values: list[Any]) -> pa.Table:
@@ -74,6 +81,7 @@ def bad_store(report_store: dict[str, Any], tmp_path_factory: pytest.TempPathFac
     ghost = _set(ann.slice(0, 1), "sample_token", ["ghost-sample"])
     ghost = _set(ghost, "annotation_token", ["ghost-annotation"])
     pq.write_table(pa.concat_tables([ann, ghost]), ann_path)
+    record_files(ann_path.parent)
     return {
         "store": store,
         "lidar": keys["lidar"],

@@ -331,7 +331,8 @@ def test_synthetic_world_end_to_end(world: dict[str, str]) -> None:
     assert all(math.isfinite(v) and 0 <= v <= 1 for v in got.values())
 
 
-@pytest.mark.xfail(strict=False, reason=(
+@pytest.mark.xfail(strict=True, reason=(
+    "fails deterministically (seeded world and detectors): mmlf-3d Few 46.8 < lidar-only 55.7; "
     "observed on this world (seed 3, mini_val), lt3d preset, All/Many/Medium/Few mAP: "
     "lidar-only 55.3/54.6/55.4/55.7, mmlf 60.3/57.1/55.6/68.3, mmlf-3d 50.2/52.4/51.7/46.8; "
     "the median surface depth puts inflated centres of large objects ~half their length in "

@@ -42,8 +42,9 @@ def _files(root: Path, folder: str) -> dict[str, int]:
 
 
 def _lt3d(*args: str) -> subprocess.Popen[str]:
-    env = {**os.environ, "LT3D_LOG_LEVEL": "WARNING"}
-    env.pop("PREFECT_API_URL", None)
+    """``lt3d ARGS`` as a user runs it: no Prefect server or home configured."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env["LT3D_LOG_LEVEL"] = "WARNING"
     return subprocess.Popen([sys.executable, "-m", "lt3d", *args], env=env, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
@@ -56,12 +57,17 @@ def _finish(procs: list[subprocess.Popen[str]], timeout_s: float = 900) -> list[
     return outs
 
 
-def test_three_concurrent_benchmarks_on_one_fresh_store(reference: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("runner", ["--no-prefect", "prefect"])
+def test_three_concurrent_benchmarks_on_one_fresh_store(reference: Path, tmp_path: Path,
+                                                        runner: str) -> None:
+    """In-process, or each through Prefect with its own temporary server on the store's home."""
     config = tmp_path / "small.toml"
     config.write_text(SMALL_TOML)
     store = tmp_path / "store"
-    _finish([_lt3d("benchmark", str(config), "--store", str(store), "--no-prefect")
-             for _ in range(3)])
+    extra = ["--no-prefect"] if runner == "--no-prefect" else []
+    outs = _finish([_lt3d("benchmark", str(config), "--store", str(store), *extra)
+                    for _ in range(3)])
+    assert not [o for o in outs if "Error" in o], outs
     assert artifact_digests(store) == artifact_digests(reference)
     assert _files(store, "sources") == _files(reference, "sources")  # every sensor file
     assert scan(Store(store), deep=True) == []

@@ -1,9 +1,11 @@
-"""The one default-size world: runtime, category coverage and realism the evaluation relies on."""
+"""The one default-size world: category coverage and realism the evaluation relies on.
+
+How long it takes to generate is measured by ``bench/synth_time.py``, not asserted here.
+"""
 
 from __future__ import annotations
 
 import json
-import time
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -14,10 +16,7 @@ from lt3d.synth import generate
 
 
 def test_default_world(tmp_path: Path) -> None:
-    started = time.perf_counter()
-    summary = generate(tmp_path)  # 10 scenes x 20 samples, seed 0
-    elapsed = time.perf_counter() - started
-    assert elapsed < 60.0, f"default world took {elapsed:.1f} s"
+    summary = generate(tmp_path)  # 10 scenes x 20 samples, seed 0 (its time: bench/synth_time.py)
 
     taxonomy = tomllib.loads(
         resources.files("lt3d.taxonomy").joinpath("data/nuscenes-lt3d.toml").read_text("utf-8")

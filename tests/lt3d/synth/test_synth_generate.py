@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +20,7 @@ def _files(root: Path) -> dict[str, bytes]:
 
 
 def test_same_seed_same_bytes_other_seed_differs(tmp_path: Path) -> None:
-    started = time.perf_counter()
     a = generate(tmp_path / "a", scenes=1, samples_per_scene=2, seed=7)
-    elapsed = time.perf_counter() - started
     b = generate(tmp_path / "b", scenes=1, samples_per_scene=2, seed=7)
     c = generate(tmp_path / "c", scenes=1, samples_per_scene=2, seed=8)
     files_a, files_b, files_c = (_files(tmp_path / n) for n in "abc")
@@ -34,7 +31,6 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path: Path) -> None:
     assert a["seed"] == 7 and c["seed"] == 8
     table = f"{a['version']}/sample_annotation.json"
     assert files_a[table] != files_c[table]
-    assert elapsed < 15.0  # a tiny world is quick (about 0.5 s on 2 cores)
 
 
 def test_regenerate_into_the_same_root(tmp_path: Path) -> None:
