@@ -30,6 +30,8 @@ from typing import Any
 
 import pytest
 
+from .lt3d.pipeline.world import TINY_TOML
+
 DATASET = "nuscenes-v1.0-mini"
 
 # Prepended to `python -c`: simulate a read-only file system under $LT3D_RO_ROOT (EROFS on every
@@ -320,27 +322,11 @@ def case_benchmark_chmod_read_only(w: World, tmp: Path) -> Case:
     """9: a benchmark on a store made read-only (the run cannot even be registered)."""
     case = case_fuse_chmod_read_only(w, tmp)
     config = tmp / "tiny.toml"
-    config.write_text(_TINY_BENCHMARK)
+    config.write_text(TINY_TOML)
     return Case(["benchmark", config, "--store", case.store, "--no-prefect"],
                 [str(case.store), "Permission denied"], case.store, wrapper=case.wrapper)
 
 
-_TINY_BENCHMARK = """
-name = "tiny"
-[dataset]
-name = "tiny"
-source = { kind = "synth", scenes = 4, samples_per_scene = 2, seed = 3 }
-[splits]
-calibrate = "mini_train"
-evaluate = "mini_val"
-[detectors]
-lidar = { name = "sim-lidar" }
-[fusion]
-methods = ["lidar-only"]
-calibrate = []
-[evaluation]
-presets = ["lt3d"]
-"""
 
 
 def _without_dac_override(store: Path) -> list[str] | None:

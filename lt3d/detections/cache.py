@@ -67,7 +67,14 @@ from lt3d.errors import InputError, LT3DError, SchemaError, UnknownName
 from lt3d.io.integrity import record_files, verify
 from lt3d.io.parquet import read_table, write_table
 from lt3d.io.schemas import SCHEMA_VERSION, schema_of
-from lt3d.io.store import Dataset, Store, commit_dir, file_digest, write_manifest
+from lt3d.io.store import (
+    Dataset,
+    Store,
+    commit_dir,
+    file_digest,
+    write_bytes_atomic,
+    write_manifest,
+)
 
 log = logging.getLogger(__name__)
 
@@ -441,9 +448,7 @@ class DetectionCache:
             log.info("%s: resuming from %s", key, staging)
         staging.mkdir(parents=True, exist_ok=True)
         if not marker.is_file():
-            tmp = marker.with_name(f".{_INPUTS}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
-            tmp.write_text(text)
-            os.replace(tmp, marker)
+            write_bytes_atomic(marker, text.encode())
         return staging
 
     def _commit(self, staging: Path, final: Path) -> None:

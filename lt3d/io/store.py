@@ -8,7 +8,6 @@ failed or interrupted ingestion never leaves a half-written dataset visible.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -27,6 +26,7 @@ import pyarrow.compute as pc
 
 from lt3d.errors import InputError, UnknownName
 from lt3d.io import faults
+from lt3d.io.integrity import sha256_file
 from lt3d.io.parquet import read_table
 
 _HOST = socket.gethostname().replace("/", "_")
@@ -58,11 +58,7 @@ def check_name(name: str) -> str:
 
 def file_digest(path: Path) -> str:
     """SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return sha256_file(path)
 
 
 @dataclass(frozen=True)

@@ -23,35 +23,13 @@ import pytest
 from lt3d.io.store import Store
 from lt3d.pipeline.maintenance import collect, scan
 
-from .world import artifact_digests
+from .world import TINY_TOML, artifact_digests
 
 pytestmark = pytest.mark.xdist_group("concurrency")
 
 SEED = 20261218
 PER_STAGE = 3
 STAGES = ("ingest", "detect", "calibrate", "fuse", "evaluate", "ablate", "report")
-TINY_TOML = """
-name = "tiny"
-[dataset]
-name = "tiny"
-source = { kind = "synth", scenes = 4, samples_per_scene = 2, seed = 3 }
-[splits]
-calibrate = "mini_train"
-evaluate = "mini_val"
-[detectors]
-lidar = { name = "sim-lidar" }
-camera_2d = { name = "sim-camera-2d" }
-camera_3d = { name = "sim-camera-3d" }
-[fusion]
-methods = ["lidar-only", "mmf", "mmlf"]
-calibrate = ["mmlf"]
-[evaluation]
-presets = ["lt3d"]
-breakdowns = ["distance"]
-[report]
-ablation = true
-checks = false
-"""
 
 DRIVER = textwrap.dedent("""
     import json, os, random, sys, traceback

@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import psutil
@@ -22,6 +21,7 @@ import pytest
 
 from lt3d.pipeline.registry import Registry
 
+from .test_resume import _wait_for
 from .world import SMALL_TOML
 
 # The report is tested elsewhere; this run stops at the evaluations.
@@ -50,16 +50,6 @@ def server_processes(store: Path) -> list[psutil.Process]:
         except psutil.Error:  # gone meanwhile, or not ours
             continue
     return found
-
-
-def _wait_for(path: Path, proc: subprocess.Popen[bytes], timeout_s: float = 240) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not path.exists():
-        if proc.poll() is not None:
-            raise AssertionError(f"the run ended (rc {proc.returncode}) before {path} appeared")
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{path} did not appear in {timeout_s} s")
-        time.sleep(0.01)
 
 
 def _quiet(text: str) -> None:

@@ -28,6 +28,11 @@ calibrate = ["mmlf"]
 presets = ["lt3d"]
 """
 
+#: A tiny world with every stage (the ablation too) and no data checks: fault and bad-input tests.
+TINY_TOML = SMALL_TOML.replace('"small"', '"tiny"').replace(
+    "scenes = 10, samples_per_scene = 3, seed = 1", "scenes = 4, samples_per_scene = 2, seed = 3"
+) + 'breakdowns = ["distance"]\n[report]\nablation = true\nchecks = false\n'
+
 #: Fields whose values are times, machine paths or how a run executed (a cache manifest's
 #: ``run``: computed here, or resumed from scenes staged by workers), not results.
 VOLATILE = {"created_at", "eval_time", "runtime_s", "dataroot", "ingested_at", "seconds",
