@@ -81,3 +81,47 @@ def test_compare_flags_regressions_and_exits_1(tmp_path: Path) -> None:
     assert out.exit_code == 0, out.output
     out = CliRunner().invoke(app, ["runs", "compare", "latest", "nope", "--store", str(tmp_path)])
     assert out.exit_code == 2
+
+
+WRITER = """
+import sys
+from lt3d.pipeline.registry import Registry, StageRecord
+reg = Registry(sys.argv[1])
+run = sys.argv[2]
+reg.start_run(run, "unit", "0123456789abcdef", "{}")
+for i in range(25):
+    reg.add_stage(run, StageRecord("detect", f"detect:{i}", "k", "computed", "new", 0.1, {}))
+reg.finish_run(run, "completed")
+"""
+
+HOLDER = """
+import sys, time, duckdb
+con = duckdb.connect(sys.argv[1])  # a user's DuckDB shell holding the file read-write
+con.execute("select count(*) from runs").fetchall()
+print("holding", flush=True)
+time.sleep(float(sys.argv[2]))
+con.close()
+"""
+
+
+def test_concurrent_writers_queue_and_none_is_lost(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    Registry(tmp_path).start_run("r0", "unit", "0123456789abcdef", "{}")  # create the file
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path / "registry.duckdb"),
+                               "1.5"], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout is not None and holder.stdout.readline().strip() == "holding"
+    writers = [subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path), f"r{i}"],
+                                stderr=subprocess.PIPE, text=True) for i in range(1, 5)]
+    for w in writers:
+        _, err = w.communicate(timeout=300)
+        assert w.returncode == 0, err
+    assert holder.wait(timeout=60) == 0
+    holder.stdout.close()
+    runs = {r["run_id"]: r for r in Registry(tmp_path).runs().to_pylist()}
+    assert set(runs) == {"r0", "r1", "r2", "r3", "r4"}
+    for i in range(1, 5):
+        info = Registry(tmp_path).run(f"r{i}")
+        assert info["status"] == "completed"
+        assert [s["seq"] for s in info["stages"]] == list(range(1, 26))
