@@ -145,7 +145,11 @@ def synth(
 def ingest_nuscenes_cmd(
     dataroot: Annotated[Path, typer.Argument(help="nuScenes dataset root.")],
     version: Annotated[
-        str, typer.Option(help="Table folder: v1.0-mini, v1.0-trainval or v1.0-test.")
+        str,
+        typer.Option(
+            help="Table folder: v1.0-mini, v1.0-trainval or v1.0-test (Lyft: v1.01-train, "
+            "v1.01-test)."
+        ),
     ] = "v1.0-mini",
     store: StoreOpt = None,
     name: Annotated[
@@ -153,7 +157,10 @@ def ingest_nuscenes_cmd(
     ] = None,
     splits: Annotated[
         Path | None,
-        typer.Option(help='Split lists JSON {"splits": {name: [scene names]}} (default official).'),
+        # "\[" keeps rich from reading "[scene names]" as markup (and dropping it).
+        typer.Option(
+            help='Split lists JSON {"splits": {name: \\[scene names]}} (default official).'
+        ),
     ] = None,
     check_files: Annotated[
         bool, typer.Option("--check-files", help="Also check that every sensor file exists.")
@@ -161,8 +168,15 @@ def ingest_nuscenes_cmd(
     sweeps: Annotated[
         bool, typer.Option("--sweeps", help="Also ingest non-key-frame sample_data (sweeps).")
     ] = False,
+    taxonomy: Annotated[
+        str | None,
+        typer.Option(
+            help="Raw taxonomy of the tables' categories: nuscenes or lyft (lt3d/taxonomy/data/"
+            "lyft.toml); default chosen by --version (v1.01-* -> lyft, else nuscenes)."
+        ),
+    ] = None,
 ) -> None:
-    """Ingest nuScenes v1.0 tables into the store as Parquet."""
+    """Ingest nuScenes v1.0 tables (or tables in that schema, such as Lyft's) as Parquet."""
     from lt3d.data import SplitLists
     from lt3d.io.ingest.nuscenes import ingest_nuscenes
 
@@ -181,12 +195,14 @@ def ingest_nuscenes_cmd(
             splits=split_lists,
             check_files=check_files,
             sweeps=sweeps,
+            taxonomy=taxonomy,
         )
     except LT3DError as exc:
         raise _fail(exc) from None
     console.print(
         f"ingested {result.name} into {result.path}: "
         + ", ".join(f"{k} {v}" for k, v in result.counts.items())
+        + f" (raw taxonomy {result.raw_taxonomy})"
     )
 
 
@@ -194,9 +210,10 @@ def ingest_nuscenes_cmd(
 def info(
     dataset: Annotated[str, typer.Argument(help="Dataset name in the store.")],
     store: StoreOpt = None,
-    taxonomy: Annotated[str, typer.Option(help="Taxonomy to count classes under.")] = (
-        "nuscenes-lt3d"
-    ),
+    taxonomy: Annotated[
+        str,
+        typer.Option(help="Taxonomy to count classes under: nuscenes-lt3d or nuscenes-detection."),
+    ] = "nuscenes-lt3d",
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Summarise a dataset: scenes, samples and class counts per group and split."""
@@ -235,10 +252,17 @@ def info(
     for cls in order:
         ct.add_row(groups[cls] or "-", cls, *(str(by_class[cls].get(s, 0)) for s in splits))
     console.print(ct)
+    raw = summary.raw_taxonomy or "not recorded"
+    console.print(f"raw categories mapped by raw taxonomy {raw}")
     if summary.unmapped:
         console.print(
             "not mapped to a class: " + ", ".join(f"{k} {v}" for k, v in summary.unmapped.items())
         )
+        if not any(n for *_, n in summary.classes):
+            console.print(
+                f"[bold]warning:[/bold] no annotation has a {summary.taxonomy} class: every AP "
+                "would be 0; re-ingest with --taxonomy (e.g. lyft for Lyft tables)"
+            )
     warnings = ds.manifest.get("warnings") or {}
     if warnings:
         console.print(f"ingestion warnings: {json.dumps(warnings, sort_keys=True)}")
@@ -384,18 +408,42 @@ def fuse(
         str | None, typer.Option(help="Cache key of the 2D (or, for mmf, camera 3D) detections.")
     ] = None,
     store: StoreOpt = None,
+    param: Annotated[list[str] | None, typer.Option(
+        "--set", help="Override a fusion parameter: KEY=VALUE (VALUE as JSON, else a string; "
+                      "TABLE.CLASS=VALUE for one class of a per-class table, e.g. "
+                      "factor.child=3.0). Repeatable; applied after --params.")] = None,
+    params_file: Annotated[Path | None, typer.Option(
+        "--params", help="TOML file of parameter overrides (the keys of the preset files, "
+                         "per-class tables as [factor] etc.).")] = None,
+    calibration: Annotated[str | None, typer.Option(
+        help="Calibration artifact (key or JSON path) of METHOD: its parameters are applied "
+             "first, then --params and --set.")] = None,
     key_out: Annotated[Path | None, typer.Option(help="Write the fused key here.")] = None,
     force: Annotated[bool, typer.Option(
         "--force", help="Recompute even when the result is stored.")] = False,
 ) -> None:
-    """Fuse cached LiDAR detections with camera detections into a new cache entry."""
+    """Fuse cached LiDAR detections with camera detections into a new cache entry.
+
+    Parameter overrides are checked against the preset's parameter schema before anything is
+    read: an unknown key or a bad value exits 2 naming the key.
+    """
+    from lt3d.fusion.params import check_overrides, load_params_file, merge_overrides, parse_set
     from lt3d.fusion.run import run_fuse
 
     try:
-        entry = run_fuse(method, dataset, split, lidar, camera, store, force=force)
+        from_file = load_params_file(params_file) if params_file is not None else {}
+        if params_file is not None:
+            check_overrides(method, from_file, origin=str(params_file))
+        from_set = parse_set(param or [])
+        check_overrides(method, from_set)
+        overrides = merge_overrides(from_file, from_set)
+        check_overrides(method, overrides, origin="--params/--set")
+        entry = run_fuse(method, dataset, split, lidar, camera, store,
+                         params=overrides or None, calibration=calibration, force=force)
     except (LT3DError, ValueError) as exc:
         raise _fail(exc) from None
-    console.print(f"fused-{method}: {entry.status}, key {entry.key}, {entry.rows} rows")
+    console.print(f"fused-{method}: {entry.status}, key {entry.key}, {entry.rows} rows"
+                  f" (scores in {entry.score_domain})")
     if key_out is not None:
         key_out.parent.mkdir(parents=True, exist_ok=True)
         key_out.write_text(entry.key + "\n")

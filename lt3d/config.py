@@ -34,7 +34,15 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    model_serializer,
+    model_validator,
+)
 
 from lt3d.errors import InputError, UnknownName
 
@@ -54,7 +62,12 @@ class SynthSource(BaseModel):
 
 
 class NuScenesSource(BaseModel):
-    """A nuScenes-format dataset on disk (``lt3d ingest nuscenes``)."""
+    """A nuScenes-format dataset on disk (``lt3d ingest nuscenes``).
+
+    ``splits``: a split-lists JSON file (``{"splits": {name: [scene names]}}``, as ``lt3d ingest
+    nuscenes --splits``) instead of the official lists; its SHA-256 is part of the ingest key.
+    Left out of the config's JSON (and so of its hash) when not given.
+    """
 
     model_config = _FROZEN
     kind: Literal["nuscenes"] = "nuscenes"
@@ -62,6 +75,15 @@ class NuScenesSource(BaseModel):
     version: str = "v1.0-trainval"
     sweeps: bool = False
     check_files: bool = False
+    splits: str | None = Field(default=None, min_length=1,
+                               description="split-lists JSON file (default: the official lists)")
+
+    @model_serializer(mode="wrap")
+    def _without_default_splits(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        doc: dict[str, Any] = handler(self)
+        if doc.get("splits") is None:
+            doc.pop("splits", None)  # configs without it keep their hash and ingest key
+        return doc
 
 
 class DatasetConfig(BaseModel):
@@ -156,7 +178,7 @@ class BenchmarkConfig(BaseModel):
 
     @model_validator(mode="after")
     def _consistent(self) -> BenchmarkConfig:
-        from lt3d.fusion.params import resolve_params
+        from lt3d.fusion.params import check_overrides, resolve_params
         from lt3d.metrics.presets import load_preset
 
         for method in self.fusion.methods:
@@ -173,6 +195,11 @@ class BenchmarkConfig(BaseModel):
         for method in (*self.fusion.params, *self.fusion.grid):
             if method not in self.fusion.methods:
                 raise ValueError(f"fusion params/grid for {method!r}, not in fusion.methods")
+        for method, params in self.fusion.params.items():
+            try:  # against the preset's parameter schema, before any stage runs
+                check_overrides(method, params, origin=f"fusion.params.{method}")
+            except InputError as exc:
+                raise ValueError(str(exc)) from None
         if self.report.ablation and (self.detectors.camera_2d is None
                                      or self.detectors.camera_3d is None):
             raise ValueError("report.ablation needs detectors.camera_2d and camera_3d")

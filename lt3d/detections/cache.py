@@ -9,9 +9,24 @@ key changes (the old entry stays until removed).
 Layout, under ``<store>/detections/``::
 
     <key>/_manifest.json                    inputs, config hash, row counts per scene, schema
-                                            version, creation time, status (written last)
+                                            version, score domain, creation time, status
+                                            (written last)
     <key>/scene=<scene_token>/part.parquet  the scene's detections (possibly no rows)
+    <key>/scene=<scene_token>/<side>.parquet  the scene's side tables, if the detector has any
+                                            (a fused entry: ``provenance.parquet``)
     <key>.partial/...                       the staging area of a run not yet committed
+
+Side tables. A detector may produce, per scene, tables stored beside its detections
+(:attr:`DetectorSpec.side_tables`: file stem -> a table schema of :mod:`lt3d.io.schemas`, or
+one a module of :data:`SIDE_SCHEMA_MODULES` registers there), such as the fusion provenance:
+its ``compute_scene`` returns a :class:`SceneOutput`. They are staged, recorded and committed
+with the scene (written before ``part.parquet``, which marks the scene done, so a scene is
+reused only with all its side tables), covered by the entry's file record, and their rows are
+put in the canonical order below. The manifest lists them per scene.
+
+Score domain. The manifest's ``score_domain`` (one of :data:`SCORE_DOMAINS`) says where the
+entry's scores may lie; a run gives it in its notes (``notes["score_domain"]``), and a manifest
+without it means ``[0, 1]`` (:func:`score_domain`). The data checks test scores against it.
 
 Commit. A run writes each scene's file atomically into ``<key>.partial/`` as soon as the scene is
 computed, writes the manifest there last, then renames the folder to ``<key>``: an entry is
@@ -37,6 +52,7 @@ returned them in.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import logging
 import os
@@ -65,7 +81,7 @@ from lt3d.detections.lookup import (
 from lt3d.detections.tables import Detections2D, Detections3D
 from lt3d.errors import InputError, LT3DError, SchemaError, UnknownName
 from lt3d.io.integrity import record_files, verify
-from lt3d.io.parquet import read_table, write_table
+from lt3d.io.parquet import conform, read_table, write_table
 from lt3d.io.schemas import SCHEMA_VERSION, schema_of
 from lt3d.io.store import (
     Dataset,
@@ -86,8 +102,52 @@ _TOKEN_RE = re.compile(r"^[A-Za-z0-9._-]+$")
 KINDS = ("3d", "2d")
 MODALITIES = ("lidar", "camera")
 
-#: scene token -> that scene's detections, as a container or as a table of the spec's schema.
-ComputeScene = Callable[[str], Detections3D | Detections2D | pa.Table]
+#: Score domains an entry may declare (manifest ``score_domain``), narrowest first: scores in
+#: [0, 1]; non-negative (e.g. linear 2D-score factors above 1); any finite number (raw margins).
+SCORE_DOMAINS = ("[0, 1]", "[0, inf)", "real")
+#: The domain of an entry whose manifest declares none (every entry made before the field).
+DEFAULT_SCORE_DOMAIN = "[0, 1]"
+_SIDE_RE = re.compile(r"^[a-z][a-z0-9_]*$")
+#: Side-table schemas declared outside :mod:`lt3d.io.schemas`, and the module that registers each
+#: (imported before such a table is read, so any reader of the cache can read it).
+SIDE_SCHEMA_MODULES = {"fusion_provenance": "lt3d.fusion.provenance"}
+
+
+def _side_schema(table: str) -> pa.Schema:
+    """The schema of a side table, registering it first where a module declares it."""
+    module = SIDE_SCHEMA_MODULES.get(table)
+    if module is not None:
+        importlib.import_module(module)
+    return schema_of(table)
+
+
+def score_domain(manifest: Mapping[str, Any]) -> str:
+    """The score domain an entry's manifest declares (``[0, 1]`` when it declares none)."""
+    value = manifest.get("score_domain")
+    return str(value) if value in SCORE_DOMAINS else DEFAULT_SCORE_DOMAIN
+
+
+def widest_domain(*domains: str) -> str:
+    """The narrowest of :data:`SCORE_DOMAINS` holding every domain given (``[0, 1]`` if none)."""
+    return SCORE_DOMAINS[max((SCORE_DOMAINS.index(d) for d in domains), default=0)]
+
+
+@dataclass(frozen=True)
+class SceneOutput:
+    """What ``compute_scene`` returns for a detector with side tables.
+
+    Attributes:
+        detections: the scene's detections (a container, or a table of the spec's schema).
+        side: file stem -> the scene's side table (one per :attr:`DetectorSpec.side_tables`).
+    """
+
+    detections: Detections3D | Detections2D | pa.Table
+    side: Mapping[str, pa.Table] = field(default_factory=dict)
+
+
+#: scene token -> that scene's detections, as a container or as a table of the spec's schema
+#: (a :class:`SceneOutput` when the spec has side tables).
+ComputeScene = Callable[[str], Detections3D | Detections2D | pa.Table | SceneOutput]
 
 
 def canonical_json(value: Any) -> str:
@@ -119,6 +179,8 @@ class DetectorSpec:
         taxonomy: the taxonomy of the output classes.
         kind: ``3d`` (Detections3D) or ``2d`` (Detections2D).
         modality: ``lidar`` or ``camera`` (``2d`` requires ``camera``).
+        side_tables: per-scene tables stored beside the detections: file stem ([a-z0-9_],
+            not ``part``) -> table name of :mod:`lt3d.io.schemas`; in the key when not empty.
     """
 
     name: str
@@ -128,6 +190,7 @@ class DetectorSpec:
     taxonomy: str = "nuscenes-lt3d"
     kind: str = "3d"
     modality: str = "lidar"
+    side_tables: Mapping[str, str] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
         if not _NAME_RE.match(self.name):
@@ -142,6 +205,14 @@ class DetectorSpec:
             raise ValueError(
                 f"DetectorSpec: 2d detections need modality 'camera', got {self.modality!r}"
             )
+        for stem, table in self.side_tables.items():
+            if not _SIDE_RE.match(stem) or stem == "part":
+                raise ValueError(f"DetectorSpec.side_tables: expected a file stem of "
+                                 f"[a-z0-9_] other than 'part', got {stem!r}")
+            try:
+                _side_schema(table)
+            except UnknownName as exc:
+                raise ValueError(f"DetectorSpec.side_tables[{stem!r}]: {exc}") from None
         self.config_json()
 
     @property
@@ -173,17 +244,20 @@ class DetectorSpec:
             ) from None
 
     def key_inputs(self, dataset: Dataset, split: str) -> dict[str, Any]:
-        """Everything the cache key is derived from."""
+        """Everything the cache key is derived from (``side_tables`` only when there are any)."""
+        detector: dict[str, Any] = {
+            "name": self.name,
+            "version": self.version,
+            "config": dict(self.config),
+            "weights_sha256": self.weights_digest(),
+            "taxonomy": self.taxonomy,
+            "kind": self.kind,
+            "modality": self.modality,
+        }
+        if self.side_tables:
+            detector["side_tables"] = {k: self.side_tables[k] for k in sorted(self.side_tables)}
         return {
-            "detector": {
-                "name": self.name,
-                "version": self.version,
-                "config": dict(self.config),
-                "weights_sha256": self.weights_digest(),
-                "taxonomy": self.taxonomy,
-                "kind": self.kind,
-                "modality": self.modality,
-            },
+            "detector": detector,
             "dataset_fingerprint": dataset.fingerprint,
             "split": split,
             "schema_version": SCHEMA_VERSION,
@@ -230,6 +304,16 @@ class CacheEntry:
     def taxonomy(self) -> str:
         """The taxonomy of the classes."""
         return str(self.manifest["inputs"]["detector"]["taxonomy"])
+
+    @property
+    def score_domain(self) -> str:
+        """Where the scores may lie (one of :data:`SCORE_DOMAINS`; ``[0, 1]`` if undeclared)."""
+        return score_domain(self.manifest)
+
+    @property
+    def side_tables(self) -> dict[str, str]:
+        """The entry's side tables: file stem -> table name (none for most entries)."""
+        return dict(self.manifest.get("side_tables") or {})
 
 
 class DetectionCache:
@@ -346,28 +430,37 @@ class DetectionCache:
                     record=scene,
                     field="scene_token",
                 )
+        notes = dict(notes or {})
+        domain = notes.pop("score_domain", DEFAULT_SCORE_DOMAIN)
+        if domain not in SCORE_DOMAINS:
+            raise InputError(f"expected a score domain of {list(SCORE_DOMAINS)}, got {domain!r}",
+                             record=key, field="score_domain")
         checker = _SceneChecker(spec, dataset)
         staging = self._stage(key, inputs)
         reused = 0
         records: list[dict[str, Any]] = []
         for i, scene in enumerate(scenes):
-            rel = f"scene={scene}/part.parquet"
-            path = staging / rel
-            table = _read_staged(path, spec.table, scene)
-            if table is not None:
+            staged = _read_staged_scene(staging, spec, scene)
+            if staged is not None:
                 reused += 1
+                table, sides = staged
             else:
                 log.info("%s: computing scene %d of %d (%s)", key, i + 1, len(scenes), scene)
-                table = checker.check(compute_scene(scene), scene)
-                write_table(table, path, spec.table)
-            records.append(
-                {
-                    "scene_token": scene,
-                    "file": rel,
-                    "rows": table.num_rows,
-                    "sha256": file_digest(path),
+                table, sides = _write_scene(staging, spec, checker, compute_scene(scene), scene)
+            rel = _part(scene)
+            record: dict[str, Any] = {
+                "scene_token": scene,
+                "file": rel,
+                "rows": table.num_rows,
+                "sha256": file_digest(staging / rel),
+            }
+            if sides:
+                record["side"] = {
+                    stem: {"file": _side(scene, stem), "rows": t.num_rows,
+                           "sha256": file_digest(staging / _side(scene, stem))}
+                    for stem, t in sides.items()
                 }
-            )
+            records.append(record)
         status = "computed" if reused == 0 else f"resumed ({reused} of {len(scenes)} scenes reused)"
         manifest = {
             "key": key,
@@ -379,6 +472,9 @@ class DetectionCache:
             "split": split,
             "scenes": records,
             "rows": sum(r["rows"] for r in records),
+            "score_domain": domain,
+            **({"side_tables": {k: spec.side_tables[k] for k in sorted(spec.side_tables)}}
+               if spec.side_tables else {}),
             "schema_version": SCHEMA_VERSION,
             "lt3d_version": lt3d.__version__,
             "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -387,7 +483,7 @@ class DetectionCache:
                 "scenes_reused": reused,
                 "scenes_computed": len(scenes) - reused,
             },
-            "notes": dict(notes or {}),
+            "notes": notes,
         }
         write_manifest(staging / MANIFEST, manifest)
         (staging / _INPUTS).unlink(missing_ok=True)
@@ -407,8 +503,7 @@ class DetectionCache:
         staging = self.root / f"{key}{_PARTIAL}"
         same = staging.is_dir() and _staged_inputs(staging) == _inputs_text(inputs)
         return [s for s in split_scenes(dataset, split)
-                if not (same and _read_staged(staging / f"scene={s}/part.parquet", spec.table,
-                                              s) is not None)]
+                if not (same and _read_staged_scene(staging, spec, s) is not None)]
 
     def stage_scene(self, spec: DetectorSpec, dataset: Dataset, split: str, scene: str,
                     compute_scene: ComputeScene) -> None:
@@ -431,11 +526,9 @@ class DetectionCache:
             if (self.root / key / MANIFEST).is_file():  # committed while this task waited
                 return
             staging = self._stage(key, inputs)
-            path = staging / f"scene={scene}/part.parquet"
-            if _read_staged(path, spec.table, scene) is not None:
+            if _read_staged_scene(staging, spec, scene) is not None:
                 return
-            table = _SceneChecker(spec, dataset).check(compute_scene(scene), scene)
-            write_table(table, path, spec.table)
+            _write_scene(staging, spec, _SceneChecker(spec, dataset), compute_scene(scene), scene)
 
     def _stage(self, key: str, inputs: Mapping[str, Any]) -> Path:
         """The staging folder of ``key``, emptied if it holds another run's inputs."""
@@ -531,6 +624,24 @@ class DetectionCache:
             return schema_of(entry.table).empty_table()
         return pa.concat_tables(parts)
 
+    def open_side(self, key: str, stem: str) -> pa.Table | None:
+        """A side table of an entry (e.g. ``provenance``), scene after scene; None if it has none.
+
+        Raises:
+            UnknownName: no such entry.
+            SchemaError: the entry is damaged, or a side file does not match its schema.
+        """
+        entry = self.get(key)
+        table = entry.side_tables.get(stem)
+        if table is None:
+            return None
+        schema = _side_schema(table)
+        parts = [read_table(entry.path / s["side"][stem]["file"], table) for s in entry.scenes
+                 if stem in (s.get("side") or {})]
+        if not parts:
+            return schema.empty_table()
+        return pa.concat_tables(parts)
+
     def detections(self, key: str) -> Detections3D | Detections2D:
         """All detections of an entry as a container."""
         entry = self.get(key)
@@ -588,6 +699,50 @@ def _read_manifest(path: Path) -> dict[str, Any]:
     if not isinstance(doc, dict):
         raise SchemaError(f"{path / MANIFEST}: expected a JSON object")
     return doc
+
+
+def _part(scene: str) -> str:
+    """A scene's detections file, relative to the entry folder."""
+    return f"scene={scene}/part.parquet"
+
+
+def _side(scene: str, stem: str) -> str:
+    """A scene's side-table file, relative to the entry folder."""
+    return f"scene={scene}/{stem}.parquet"
+
+
+def _read_staged_scene(staging: Path, spec: DetectorSpec, scene: str
+                       ) -> tuple[pa.Table, dict[str, pa.Table]] | None:
+    """A scene finished by an earlier run (detections and every side table), or None."""
+    sides: dict[str, pa.Table] = {}
+    for stem, table in spec.side_tables.items():
+        path = staging / _side(scene, stem)
+        if not path.is_file():
+            return None
+        try:
+            _side_schema(table)
+            sides[stem] = read_table(path, table)
+        except (LT3DError, OSError, pa.ArrowException) as exc:
+            log.warning("%s: not reusable (%s); recomputing the scene", path, exc)
+            return None
+    dets = _read_staged(staging / _part(scene), spec.table, scene)
+    return None if dets is None else (dets, sides)
+
+
+def _write_scene(staging: Path, spec: DetectorSpec, checker: _SceneChecker,
+                 output: Detections3D | Detections2D | pa.Table | SceneOutput, scene: str
+                 ) -> tuple[pa.Table, dict[str, pa.Table]]:
+    """Check a computed scene and write it: the side tables first, ``part.parquet`` last."""
+    if isinstance(output, SceneOutput):
+        dets, side = output.detections, dict(output.side)
+    else:
+        dets, side = output, {}
+    table = checker.check(dets, scene)
+    sides = checker.check_side(side, scene)
+    for stem, t in sides.items():
+        write_table(t, staging / _side(scene, stem), spec.side_tables[stem])
+    write_table(table, staging / _part(scene), spec.table)
+    return table, sides
 
 
 def _read_staged(path: Path, table: str, scene: str) -> pa.Table | None:
@@ -674,3 +829,46 @@ class _SceneChecker:
                 "expected the sample_data token of the sample's camera image, got another",
             )
         return dets.take(canonical_order(dets, self.samples)).to_arrow()
+
+    def check_side(self, side: Mapping[str, pa.Table], scene: str) -> dict[str, pa.Table]:
+        """A scene's side tables, checked and in canonical order.
+
+        One per declared stem, each of its schema, its rows of the scene's samples and, with a
+        ``detection_index``, one row per (sample_token, detection_index).
+        """
+        want = dict(self.spec.side_tables)
+        if set(side) != set(want):
+            raise InputError(
+                f"expected the side tables {sorted(want)} for scene {scene}, got {sorted(side)}",
+                file=self.origin, record=scene)
+        out: dict[str, pa.Table] = {}
+        for stem in sorted(want):
+            origin = f"{self.origin} ({stem} of scene {scene})"
+            try:
+                t = conform(side[stem], want[stem], origin=origin)
+            except SchemaError as exc:
+                raise InputError(str(exc), file=self.origin, record=scene) from None
+            if "sample_token" in t.column_names and t.num_rows:
+                pos = pc.index_in(t.column("sample_token"),
+                                  value_set=self.samples.column("sample_token"))
+                of_scene = self.samples.column("scene_token").combine_chunks().take(pos)
+                ok = pc.fill_null(pc.equal(of_scene, scene), False)
+                if not pc.all(ok).as_py():
+                    i = int(np.nonzero(~np.asarray(ok.to_numpy(zero_copy_only=False)))[0][0])
+                    raise InputError(f"expected a sample of scene {scene}, got another",
+                                     file=origin, record=str(t.column("sample_token")[i]),
+                                     field="sample_token")
+                if "detection_index" in t.column_names:
+                    p = np.asarray(pos.to_numpy(zero_copy_only=False), dtype=np.int64)
+                    di = np.asarray(t.column("detection_index").to_numpy(), dtype=np.int64)
+                    order = np.lexsort((di, p))
+                    same = (p[order][1:] == p[order][:-1]) & (di[order][1:] == di[order][:-1])
+                    if same.any():
+                        i = int(order[1:][same][0])
+                        raise InputError(
+                            f"expected one row per sample and detection_index, got "
+                            f"detection_index {di[i]} twice", file=origin,
+                            record=str(t.column("sample_token")[i]), field="detection_index")
+                    t = t.take(pa.array(order, type=pa.int64()))
+            out[stem] = t
+        return out

@@ -55,8 +55,15 @@ def import_cmd(
         typer.Option(help="coco/txt: JSON category list (id -> class); default taxonomy order."),
     ] = None,
     store: StoreOpt = None,
+    key_out: Annotated[
+        Path | None, typer.Option(help="Also write the cache key to this file.")
+    ] = None,
 ) -> None:
-    """Import a detections file into the cache (validated first; nothing cached on error)."""
+    """Import a detections file into the cache (validated first; nothing cached on error).
+
+    A nusc file is read by the reader of ``lt3d evaluate``, with the same rules (``meta``
+    required, a missing score is -1, ...).
+    """
     from lt3d.detections.cache import DetectionCache
     from lt3d.detections.formats import load_categories
     from lt3d.detections.stage import import_detections
@@ -84,6 +91,9 @@ def import_cmd(
         f"{entry.key}: {entry.status} ({entry.rows} detections in {len(entry.scenes)} "
         f"scene(s), {entry.table})"
     )
+    if key_out is not None:
+        key_out.parent.mkdir(parents=True, exist_ok=True)
+        key_out.write_text(entry.key + "\n")
 
 
 @app.command("export")
@@ -100,12 +110,21 @@ def export_cmd(
     dataset: Annotated[
         str | None, typer.Option(help="Dataset name (default: the entry's dataset).")
     ] = None,
+    taxonomy: Annotated[
+        str | None,
+        typer.Option(help="Write the classes of this taxonomy, e.g. nuscenes-detection (the "
+                          "official 10; classes without one are dropped); default the entry's."),
+    ] = None,
     store: StoreOpt = None,
 ) -> None:
-    """Export an entry to a nuScenes submission JSON or COCO results JSON."""
+    """Export an entry to a nuScenes submission JSON or COCO results JSON.
+
+    With ``--taxonomy nuscenes-detection`` a submission has the official classes, which the
+    nuScenes devkit and ``lt3d evaluate --preset nuscenes`` take; what was dropped is printed.
+    """
     from lt3d.detections.cache import DetectionCache
     from lt3d.detections.formats import check_output_file, load_categories
-    from lt3d.detections.stage import export_detections
+    from lt3d.detections.stage import export_entry
 
     try:
         check_output_file(out)  # before the work: the export is one file, written atomically
@@ -114,10 +133,21 @@ def export_cmd(
         ds = cache.store.open_dataset(dataset) if dataset is not None else None
         cats = load_categories(categories) if categories is not None else None
         chosen = fmt or ("nusc" if entry.table == "detections_3d" else "coco")
-        path = export_detections(cache, entry.key, chosen, out, dataset=ds, categories=cats)
+        res = export_entry(cache, entry.key, chosen, out, dataset=ds, categories=cats,
+                           taxonomy=taxonomy)
     except LT3DError as exc:
         raise _fail(exc) from None
-    _say(f"{entry.key}: {entry.rows} detections written to {path} ({chosen})")
+    classes = (res.taxonomy if res.taxonomy == res.source_taxonomy
+               else f"{res.taxonomy} classes from {res.source_taxonomy}")
+    _say(f"{entry.key}: {res.rows} detections written to {res.path} ({chosen}, {classes})")
+    if res.taxonomy != res.source_taxonomy:
+        n = sum(res.dropped.values())
+        detail = ": " + ", ".join(f"{c} {k}" for c, k in res.dropped.items()) if n else ""
+        _say(f"dropped {n} of {n + res.rows} detections (no {res.taxonomy} class){detail}")
+        _say("written per class: " + (", ".join(f"{c} {k}" for c, k in res.written.items())
+                                      or "none"))
+    if res.meta is not None:
+        _say("meta: " + ", ".join(f"{k} {str(v).lower()}" for k, v in sorted(res.meta.items())))
 
 
 @app.command("ls")
@@ -171,14 +201,32 @@ def show_cmd(
     key: Annotated[str, typer.Argument(help="Entry key (or a unique prefix).")],
     store: StoreOpt = None,
 ) -> None:
-    """Print an entry's manifest."""
+    """Print an entry's manifest (JSON).
+
+    A fused entry's also gets ``provenance``: its rows per outcome (fused / relabelled /
+    unmatched / passthrough / suppressed) and per source, from its provenance files.
+    """
     from lt3d.detections.cache import DetectionCache
 
     try:
-        entry = DetectionCache(store).get(key)
+        cache = DetectionCache(store)
+        entry = cache.get(key)
+        doc = dict(entry.manifest)
+        if "provenance" in entry.side_tables:
+            import pyarrow.compute as pc
+
+            prov = cache.open_side(entry.key, "provenance")
+            if prov is not None:
+                def counts(column: str) -> dict[str, int]:
+                    assert prov is not None
+                    pairs = pc.value_counts(prov.column(column)).to_pylist()
+                    return {str(p["values"]): int(p["counts"]) for p in pairs}
+
+                doc["provenance"] = {"rows": prov.num_rows, "outcomes": counts("outcome"),
+                                     "sources": counts("source")}
     except LT3DError as exc:
         raise _fail(exc) from None
-    _say(json.dumps(entry.manifest, indent=2, sort_keys=True))
+    _say(json.dumps(doc, indent=2, sort_keys=True))
 
 
 @app.command("rm")

@@ -53,5 +53,7 @@ def run_detector(
 
     return DetectionCache(store).run(
         spec, ds, split, compute,
-        notes={"simulated": reg.simulated, "description": reg.description}, force=force,
+        notes={"simulated": reg.simulated, "description": reg.description,
+               # the registered detectors give probabilities (the cache's default domain)
+               "score_domain": getattr(reg, "score_domain", "[0, 1]")}, force=force,
     )

@@ -245,9 +245,28 @@ def _class_freq(codes: NDArrayI64) -> NDArrayF64:
     return np.asarray(f / f.sum(), dtype=np.float64)
 
 
+@cache
 def _class_sizes() -> NDArrayF64:
-    """A typical (l, w, h) per class for false positives (mean of nothing: fixed fallbacks)."""
-    return np.tile([1.0, 1.0, 1.5], (len(load_taxonomy(TAXONOMY).classes), 1))
+    """A typical (l, w, h) per class, in taxonomy order, for background false positives.
+
+    The synthetic world's mean box size of each raw category the class maps
+    (``size_wlh_mean_m`` of ``lt3d/synth/data/categories.toml``, near the nuScenes class means),
+    averaged with the categories' sampling weights (bus: bendy and rigid; emergency_vehicle:
+    ambulance and police). Read-only, the same every call.
+    """
+    from lt3d.synth.catalog import load_catalog
+
+    tax = load_taxonomy(TAXONOMY)
+    cats = load_catalog().categories
+    sizes = np.empty((len(tax.classes), 3), dtype=np.float64)
+    for i, cls in enumerate(tax.classes):
+        raws = [r for r, c in tax.mapping.items() if c == cls]
+        wlh = np.array([cats[r].size_wlh_mean_m for r in raws], dtype=np.float64)
+        weight = np.array([cats[r].weight for r in raws], dtype=np.float64)
+        w, length, h = ((weight / weight.sum())[:, None] * wlh).sum(axis=0)
+        sizes[i] = (length, w, h)
+    sizes.setflags(write=False)
+    return sizes
 
 
 def sim_lidar(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:

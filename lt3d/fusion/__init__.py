@@ -2,10 +2,26 @@
 
 Methods are named parameter sets stored as data (``presets/*.toml``): ``mmlf`` (the paper),
 ``mmlf-reference`` (mayechi/lt3d-lf as run), ``agreement-only``, ``mmf`` and ``lidar-only``.
+
+The names below are imported on first use (PEP 562), so that a light submodule such as
+:mod:`lt3d.fusion.provenance` (the provenance schema the SQL views read) loads without the
+compiled fusion kernels.
 """
 
-from lt3d.fusion.api import PROVENANCE, FusionResult, fuse
-from lt3d.fusion.params import FusionParams, available_presets, load_preset, resolve_params
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from lt3d.fusion.api import FusionResult, fuse
+    from lt3d.fusion.params import (
+        FusionParams,
+        available_presets,
+        load_preset,
+        resolve_params,
+    )
+    from lt3d.fusion.provenance import PROVENANCE
 
 __all__ = [
     "PROVENANCE",
@@ -16,3 +32,20 @@ __all__ = [
     "load_preset",
     "resolve_params",
 ]
+
+_HOME = {
+    "PROVENANCE": "lt3d.fusion.provenance",
+    "FusionParams": "lt3d.fusion.params",
+    "FusionResult": "lt3d.fusion.api",
+    "available_presets": "lt3d.fusion.params",
+    "fuse": "lt3d.fusion.api",
+    "load_preset": "lt3d.fusion.params",
+    "resolve_params": "lt3d.fusion.params",
+}
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOME.get(name)
+    if home is None:
+        raise AttributeError(f"module 'lt3d.fusion' has no attribute {name!r}")
+    return getattr(importlib.import_module(home), name)

@@ -11,9 +11,10 @@ Inputs are the store's tables: LiDAR detections (``detections_3d``), camera 2D d
 ``mmf``) and the ``sensors`` rows of the cameras (``sample_token``, ``channel``, intrinsics, image
 size and poses; other rows, such as LIDAR_TOP, are ignored). The output is a ``detections_3d``
 table of the fused detections, in the LiDAR table's row order less the deleted ones (score gate,
-MMF), with ``detection_index`` renumbered per sample; and a ``provenance`` table
-(:data:`PROVENANCE`) with one row per output row. Where the score changed, ``logit`` is null;
-a relabelled detection takes the 2D class and a null ``attribute_name``.
+MMF), each keeping the ``detection_index`` of its LiDAR detection; a ``provenance`` table
+(:data:`PROVENANCE`, :mod:`lt3d.fusion.provenance`) with one row per output row; and the
+``suppressed`` rows, the provenance of the deleted LiDAR detections. Where the score changed,
+``logit`` is null; a relabelled detection takes the 2D class and a null ``attribute_name``.
 
 ``mmlf-3d`` (``match_mode = "center_3d"``) matches by BEV centre distance instead of IoU: the 2D
 detections are inflated to 3D with each sample's key-frame LiDAR points (``points``;
@@ -40,6 +41,7 @@ from lt3d.fusion.late_fusion import (
     PASSTHROUGH,
     RELABELLED,
     SOURCES,
+    SUPPRESSED,
     FusedRows,
     fuse_pairs,
 )
@@ -47,40 +49,13 @@ from lt3d.fusion.match import camera_order
 from lt3d.fusion.mmf import mmf_sample
 from lt3d.fusion.params import FusionParams, resolve_params
 from lt3d.fusion.points import LIDAR_CHANNEL
+from lt3d.fusion.provenance import OUTCOME_OF_SOURCE, PROVENANCE
 from lt3d.geometry.boxes import Boxes3D
 from lt3d.geometry.camera import CameraBatch
 from lt3d.geometry.se3 import poses_from_columns
 from lt3d.io.parquet import conform
 from lt3d.io.schemas import BOX_FIELDS
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
-
-PROVENANCE = pa.schema(
-    [
-        pa.field("sample_token", pa.string(), nullable=False),
-        pa.field("detection_index", pa.int32(), nullable=False),
-        pa.field("lidar_detection_index", pa.int32(), nullable=False),
-        pa.field("source", pa.string(), nullable=False),
-        pa.field("lidar_class_name", pa.string(), nullable=False),
-        pa.field("lidar_score", pa.float64(), nullable=False),
-        pa.field("channel", pa.string()),
-        pa.field("sample_data_token", pa.string()),
-        pa.field("camera_detection_index", pa.int32()),
-        pa.field("iou", pa.float64()),
-        pa.field("center_dist_m", pa.float64()),
-    ],
-    metadata={"lt3d.table": "fusion_provenance", "lt3d.schema_version": "1"},
-)
-"""One row per fused detection: where it came from.
-
-``source`` is one of ``fused`` (same-class match, fused score), ``relabelled`` (class mismatch:
-the 2D class and score), ``unmatched_lidar`` (projected, matched nowhere: score times w),
-``not_projected`` (in no camera) or ``passthrough`` (unchanged: ``lidar-only``, or ``mmf``).
-``channel`` / ``sample_data_token`` / ``camera_detection_index`` name the matched 2D detection
-(for ``mmf``: the nearest same-class camera-3D detection, ``camera_detection_index`` only), null
-if none; ``iou`` is the match's IoU (image-plane matching), ``center_dist_m`` its BEV centre
-distance in metres (``center_3d`` matching, ``mmlf-3d``); each null where not applicable.
-``center_dist_m`` was added after ``iou`` (a nullable column: readers of the earlier columns are
-unaffected)."""
 
 #: The LiDAR points of each sample, LiDAR sensor frame: sample token -> (N, 3) array, or a
 #: callable taking a sample token (``center_3d`` matching, :func:`fuse`'s ``points``).
@@ -103,10 +78,14 @@ class FusionResult(NamedTuple):
     Attributes:
         detections: the fused detections (``detections_3d`` schema).
         provenance: one row per detection, same order (:data:`PROVENANCE`).
+        suppressed: one row per LiDAR detection the method deleted (a score gate, MMF's
+            filter), in the LiDAR table's order (:data:`PROVENANCE`, ``source`` and ``outcome``
+            ``suppressed``): with ``provenance``, one row per LiDAR detection.
     """
 
     detections: pa.Table
     provenance: pa.Table
+    suppressed: pa.Table = PROVENANCE.empty_table()
 
 
 NDArrayStr = np.ndarray[Any, np.dtype[np.str_]]
@@ -623,12 +602,19 @@ def _mmf(lidar: pa.Table, camera_3d: pa.Table, params: FusionParams, out: _Out) 
     cxyz = np.column_stack([_floats(camera_3d, f) for f in ("tx_m", "ty_m", "tz_m")])
     cidx = np.asarray(camera_3d.column("detection_index").to_numpy(), dtype=np.int64)
     cgroups = _groups(ctok)
+    camera_row = np.full(lidar.num_rows, -1, dtype=np.int64)
     for sample, rows in _groups(tokens).items():
         crow = cgroups.get(sample, np.zeros(0, dtype=np.int64))
         keep, _, nearest = mmf_sample(xyz[rows], cls3[rows], cxyz[crow], ccls[crow], params)
         out.keep[rows] = keep
         near = nearest >= 0
         out.camera_index[rows[near]] = cidx[crow[nearest[near]]]
+        camera_row[rows[near]] = crow[nearest[near]]
+    # The distance MMF measured to each nearest camera-3D detection (its provenance).
+    hit = np.nonzero(camera_row >= 0)[0]
+    dims = 2 if params.mmf_distance == "bev" else 3
+    diff = xyz[hit, :dims] - cxyz[camera_row[hit], :dims]
+    out.center_dist[hit] = np.sqrt((diff**2).sum(axis=1))
 
 
 def fuse(
@@ -690,20 +676,6 @@ def fuse(
     return _assemble(lidar, out, p)
 
 
-def _rank_in_sample(sample: NDArrayI64) -> NDArrayI64:
-    """Position of each row among the rows of its sample (in row order)."""
-    n = sample.size
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    order = np.argsort(sample, kind="stable")
-    s = sample[order]
-    start = np.r_[True, s[1:] != s[:-1]]
-    first = np.maximum.accumulate(np.where(start, np.arange(n), 0))
-    rank = np.empty(n, dtype=np.int64)
-    rank[order] = np.arange(n) - first
-    return rank
-
-
 def _take_strings(values: pa.Array | pa.ChunkedArray, idx: NDArrayI64) -> pa.Array:
     """``values[idx]`` as a string array, null where ``idx < 0``."""
     arr = values.combine_chunks() if isinstance(values, pa.ChunkedArray) else values
@@ -712,9 +684,7 @@ def _take_strings(values: pa.Array | pa.ChunkedArray, idx: NDArrayI64) -> pa.Arr
 
 def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
     rows = np.nonzero(out.keep)[0]
-    kept = lidar.take(pa.array(rows, type=pa.int64()))
-    _, sample = _encode(kept.column("sample_token"))
-    new_index = _rank_in_sample(sample)
+    kept = lidar if rows.size == lidar.num_rows else lidar.take(pa.array(rows, type=pa.int64()))
     source = out.source[rows]
     changed = ~np.isin(source, [PASSTHROUGH, NOT_PROJECTED]) | (
         (source == NOT_PROJECTED) & (p.not_projected == "unmatched")
@@ -727,7 +697,6 @@ def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
     book = pa.array(out.book.tolist(), type=pa.string())
     det = kept
     for name, arr in (
-        ("detection_index", pa.array(new_index, type=pa.int32())),
         ("class_name", pc.take(book, pa.array(out.class_code[rows], type=pa.int64()))),
         ("score", pa.array(out.score[rows], type=pa.float64())),
         ("logit", pa.array(logit, type=pa.float64(), mask=logit_mask)),
@@ -743,13 +712,13 @@ def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
     iou = out.iou[rows]
     dist = out.center_dist[rows]
     meta = {
-        "lt3d.table": "fusion_provenance",
-        "lt3d.schema_version": "1",
+        **{k.decode(): v.decode() for k, v in (PROVENANCE.metadata or {}).items()},
         "lt3d.fusion.preset": p.name,
         "lt3d.fusion.version": str(p.version),
         "lt3d.fusion.config_hash": p.config_hash(),
         "lt3d.fusion.params": json.dumps(p.as_dict(), sort_keys=True),
     }
+    schema = PROVENANCE.with_metadata(meta)
     dr = out.det_row[rows]
     if out.dets is not None:
         channel = _take_strings(out.dets.column("channel"), dr)
@@ -760,10 +729,9 @@ def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
     prov = pa.table(
         {
             "sample_token": kept.column("sample_token"),
-            "detection_index": pa.array(new_index, type=pa.int32()),
+            "detection_index": kept.column("detection_index"),
             "lidar_detection_index": kept.column("detection_index"),
-            "source": pc.take(pa.array(SOURCES, type=pa.string()),
-                              pa.array(source, type=pa.int64())),
+            "source": pc.take(_SOURCE_NAMES, pa.array(source, type=pa.int64())),
             "lidar_class_name": kept.column("class_name"),
             "lidar_score": kept.column("score"),
             "channel": channel,
@@ -771,7 +739,41 @@ def _assemble(lidar: pa.Table, out: _Out, p: FusionParams) -> FusionResult:
             "camera_detection_index": pa.array(ci, type=pa.int32(), mask=ci < 0),
             "iou": pa.array(iou, type=pa.float64(), mask=np.isnan(iou)),
             "center_dist_m": pa.array(dist, type=pa.float64(), mask=np.isnan(dist)),
+            "outcome": pc.take(_OUTCOME_NAMES, pa.array(source, type=pa.int64())),
         },
-        schema=PROVENANCE.with_metadata(meta),
+        schema=schema,
     )
-    return FusionResult(det, prov)
+    return FusionResult(det, prov, _suppressed(lidar, out.keep, schema))
+
+
+#: Names of the provenance codes (:data:`~lt3d.fusion.late_fusion.SOURCES`) and their outcomes.
+_SOURCE_NAMES = pa.array(SOURCES, type=pa.string())
+_OUTCOME_NAMES = pa.array([OUTCOME_OF_SOURCE[s] for s in SOURCES], type=pa.string())
+
+
+def _suppressed(lidar: pa.Table, keep: NDArrayBool, schema: pa.Schema) -> pa.Table:
+    """The provenance of the LiDAR rows not kept (``suppressed``), in LiDAR row order."""
+    gone = np.nonzero(~keep)[0]
+    if gone.size == 0:
+        return schema.empty_table()
+    lost = lidar.select(["sample_token", "detection_index", "class_name", "score"]).take(
+        pa.array(gone, type=pa.int64()))
+    k = int(gone.size)
+    name = SOURCES[SUPPRESSED]
+    return pa.table(
+        {
+            "sample_token": lost.column("sample_token"),
+            "detection_index": lost.column("detection_index"),
+            "lidar_detection_index": lost.column("detection_index"),
+            "source": pa.repeat(name, k),
+            "lidar_class_name": lost.column("class_name"),
+            "lidar_score": lost.column("score"),
+            "channel": pa.nulls(k, pa.string()),
+            "sample_data_token": pa.nulls(k, pa.string()),
+            "camera_detection_index": pa.nulls(k, pa.int32()),
+            "iou": pa.nulls(k, pa.float64()),
+            "center_dist_m": pa.nulls(k, pa.float64()),
+            "outcome": pa.repeat(OUTCOME_OF_SOURCE[name], k),
+        },
+        schema=schema,
+    )

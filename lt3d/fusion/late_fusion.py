@@ -31,9 +31,9 @@ from lt3d.fusion.match import SampleMatch
 from lt3d.fusion.params import FusionParams
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
-#: Provenance sources, by code.
-SOURCES = ("fused", "relabelled", "unmatched_lidar", "not_projected", "passthrough")
-FUSED, RELABELLED, UNMATCHED, NOT_PROJECTED, PASSTHROUGH = range(5)
+#: Provenance sources, by code (``suppressed``: a LiDAR detection the method deleted).
+SOURCES = ("fused", "relabelled", "unmatched_lidar", "not_projected", "passthrough", "suppressed")
+FUSED, RELABELLED, UNMATCHED, NOT_PROJECTED, PASSTHROUGH, SUPPRESSED = range(6)
 
 #: A score of exactly 0 or 1 is moved this far inside (0, 1) before taking its logit.
 SCORE_EPS = 1e-15

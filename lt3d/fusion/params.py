@@ -5,6 +5,14 @@ A preset file has top-level keys named as the fields of :class:`FusionParams` pl
 ``prior``, ``factor``) are TOML tables ``class = value``, and a class missing from a table takes
 the table's ``default_*`` value. Overrides (:func:`resolve_params`) use the same keys; a per-class
 override is merged key by key into the preset's table.
+
+The parameter schema is :class:`FusionParams` (each field's type, the choices of
+``_CHOICES``, the ranges :func:`_check` enforces). Overrides from the command line
+(``lt3d fuse METHOD --set KEY=VALUE --params FILE.toml``) are parsed by :func:`parse_set` and
+:func:`load_params_file`, merged by :func:`merge_overrides` and validated by
+:func:`check_overrides`: an unknown key, a key that is not a parameter (the preset's
+``name``, ``version``, ``description``, ``provenance``, its ``method``) or a bad value is an
+:class:`~lt3d.errors.InputError` naming the key.
 """
 
 from __future__ import annotations
@@ -13,10 +21,11 @@ import hashlib
 import json
 import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from functools import cache
 from importlib import resources
+from pathlib import Path
 from typing import Any, Literal
 
 from lt3d.errors import InputError, UnknownName
@@ -47,6 +56,8 @@ _CHOICES: dict[str, tuple[str, ...]] = {
 }
 _PER_CLASS = ("tau_2d", "tau_3d", "prior", "factor")
 _META = ("name", "version", "description", "provenance")
+#: Keys an override may not set: the preset's identity, and the kind of method it is.
+FIXED_KEYS = (*_META, "method")
 #: Parameters of the ``center_3d`` matching (``mmlf-3d``); left out of :meth:`FusionParams.as_dict`
 #: (so of the config hash) while ``match_mode`` is ``image_iou`` and they are at their defaults,
 #: which keeps the hashes (and cache keys) of the image-plane presets as they were.
@@ -298,12 +309,15 @@ def load_preset(name: str) -> FusionParams:
     return params
 
 
-def resolve_params(method: str, overrides: Mapping[str, Any] | None = None) -> FusionParams:
+def resolve_params(method: str, overrides: Mapping[str, Any] | None = None, *,
+                   origin: str | None = None) -> FusionParams:
     """A preset with overrides applied (per-class tables merged class by class).
 
     Args:
         method: the preset name.
         overrides: parameter name -> value, e.g. ``{"w": 0.35, "factor": {"child": 3.0}}``.
+        origin: where the overrides come from, named in errors (default ``overrides of fusion
+            preset METHOD``).
 
     Returns:
         The parameters; ``name`` stays the preset's, and the config hash tells them apart.
@@ -321,4 +335,98 @@ def resolve_params(method: str, overrides: Mapping[str, Any] | None = None) -> F
             doc[key] = {**doc[key], **value}
         else:
             doc[key] = value
-    return replace(_build(doc, f"overrides of fusion preset {method}"), name=base.name)
+    built = _build(doc, origin or f"overrides of fusion preset {method}")
+    return replace(built, name=base.name)
+
+
+def tunable_keys() -> list[str]:
+    """The parameters an override may set, sorted: every field but :data:`FIXED_KEYS`."""
+    return sorted(f.name for f in fields(FusionParams) if f.name not in FIXED_KEYS)
+
+
+def check_overrides(method: str, overrides: Mapping[str, Any] | None, *,
+                    origin: str = "--set") -> FusionParams:
+    """Validate overrides of preset ``method`` against its parameter schema; the result.
+
+    Raises:
+        UnknownName: no preset of that name.
+        InputError: an unknown key, one of :data:`FIXED_KEYS`, or a bad value (a wrong type, a
+            choice not offered, a value out of range, a class outside the taxonomy), naming
+            ``origin`` and the key.
+    """
+    known = tunable_keys()
+    for key in overrides or {}:
+        if key in FIXED_KEYS:
+            raise _bad(key, f"not a parameter (it names the preset); expected one of {known}",
+                       origin)
+        if key not in known:
+            raise _bad(key, f"unknown fusion parameter; expected one of {known}", origin)
+    return resolve_params(method, overrides, origin=origin)
+
+
+def merge_overrides(*layers: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Overrides merged in order, later layers winning (per-class tables merged by class)."""
+    out: dict[str, Any] = {}
+    for layer in layers:
+        for key, value in (layer or {}).items():
+            if key in _PER_CLASS and isinstance(value, Mapping) and isinstance(
+                    out.get(key), Mapping):
+                out[key] = {**out[key], **value}
+            elif isinstance(value, Mapping):
+                out[key] = dict(value)
+            else:
+                out[key] = value
+    return out
+
+
+def parse_set(items: Sequence[str], *, origin: str = "--set") -> dict[str, Any]:
+    """``KEY=VALUE`` items as overrides (``lt3d fuse --set``), later items winning.
+
+    ``VALUE`` is read as JSON where it parses (``0.35``, ``true``, ``["car"]``,
+    ``{"child": 3.0}``), else taken as a string (``relabel_raw``). ``TABLE.CLASS=VALUE`` sets one
+    class of a per-class table (``factor.child=3.0``). The result is not validated yet
+    (:func:`check_overrides`).
+
+    Raises:
+        InputError: an item without ``=``, an empty key, or a dotted key that is not
+            ``TABLE.CLASS`` of a per-class table (naming the key).
+    """
+    layers: list[dict[str, Any]] = []
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise InputError(f"expected KEY=VALUE, got {item!r}", file=origin,
+                             field=key if sep else None)
+        try:
+            value: Any = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        head, dot, cls = key.partition(".")
+        if dot:
+            if head not in _PER_CLASS or not cls or "." in cls:
+                raise _bad(key, f"expected KEY or TABLE.CLASS with TABLE one of "
+                                f"{list(_PER_CLASS)}", origin)
+            layers.append({head: {cls: value}})
+        else:
+            layers.append({key: value})
+    return merge_overrides(*layers)
+
+
+def load_params_file(path: str | Path) -> dict[str, Any]:
+    """Overrides from a TOML file (``lt3d fuse --params FILE.toml``): the preset files' keys.
+
+    Top-level ``key = value`` parameters and per-class tables (``[factor]`` ``child = 3.0``);
+    not validated yet (:func:`check_overrides`).
+
+    Raises:
+        InputError: the file cannot be read or is not TOML, naming the file.
+    """
+    p = Path(path)
+    try:
+        return dict(tomllib.loads(p.read_text()))
+    except OSError as exc:
+        raise InputError(f"cannot read the parameters file: {exc.strerror or exc}",
+                         file=str(p)) from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"expected TOML, got an error: {exc}", file=str(p)) from None

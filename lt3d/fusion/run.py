@@ -1,4 +1,10 @@
-"""The fusion stage: fuse cached detections scene by scene into a new cache entry."""
+"""The fusion stage: fuse cached detections scene by scene into a new cache entry.
+
+Each scene's fused detections are stored with their provenance beside them
+(``scene=<token>/provenance.parquet``, :mod:`lt3d.fusion.provenance`: one row per LiDAR
+detection, the suppressed ones included), and the entry's manifest records the score domain its
+rules can give (:func:`lt3d.fusion.domain.fused_score_domain`).
+"""
 
 from __future__ import annotations
 
@@ -8,11 +14,20 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from lt3d.detections.cache import CacheEntry, ComputeScene, DetectionCache, DetectorSpec
+from lt3d.detections.cache import (
+    DEFAULT_SCORE_DOMAIN,
+    CacheEntry,
+    ComputeScene,
+    DetectionCache,
+    DetectorSpec,
+    SceneOutput,
+)
 from lt3d.errors import InputError
 from lt3d.fusion.api import fuse
+from lt3d.fusion.domain import fused_score_domain
 from lt3d.fusion.params import resolve_params
 from lt3d.fusion.points import LIDAR_CHANNEL, load_points
+from lt3d.fusion.provenance import SIDE_TABLES
 from lt3d.io.store import Dataset, Store
 
 
@@ -134,9 +149,10 @@ def fuse_job(
         taxonomy=lidar_entry.taxonomy,
         kind="3d",
         modality="lidar",
+        side_tables=SIDE_TABLES,
     )
 
-    def compute(scene: str) -> pa.Table:
+    def compute(scene: str) -> SceneOutput:
         lid = lidar.filter(pc.field("scene_token") == scene)
         cam = camera.filter(pc.field("scene_token") == scene) if camera is not None else None
         samples = lid.column("sample_token").unique()
@@ -149,9 +165,14 @@ def fuse_job(
             tokens = sorted(str(t) for t in samples.to_pylist() if t in with_dets)
             points = load_points(ds.dataroot, sens, tokens)
         result = fuse(method, lid, cam2d, cam3d, sens, params, points=points)
-        return result.detections
+        provenance = pa.concat_tables([result.provenance, result.suppressed])
+        return SceneOutput(result.detections, {"provenance": provenance})
 
+    domain = fused_score_domain(
+        resolved, lidar_entry.score_domain,
+        cam_entry.score_domain if cam_entry is not None else DEFAULT_SCORE_DOMAIN)
     notes = {"method": method, "lidar": lidar_entry.key,
              "camera": cam_entry.key if cam_entry else None,
-             **({"calibration": calibration_key} if calibration_key else {})}
+             **({"calibration": calibration_key} if calibration_key else {}),
+             "score_domain": domain}
     return spec, ds, split, compute, notes

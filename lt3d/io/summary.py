@@ -7,6 +7,7 @@ from typing import Any
 
 import duckdb
 
+from lt3d.errors import UnknownName
 from lt3d.io.store import Dataset
 from lt3d.taxonomy import load_taxonomy
 
@@ -21,6 +22,8 @@ class DatasetSummary:
         classes: rows (class, group, split, count) under the taxonomy, in taxonomy order.
         taxonomy: the taxonomy the classes are counted under.
         unmapped: raw category -> count of annotations with no class under the taxonomy.
+        raw_taxonomy: how the raw categories were mapped at ingestion (``nuscenes``, ``lyft``);
+            ``None`` for a dataset whose manifest does not record it.
     """
 
     name: str
@@ -28,12 +31,14 @@ class DatasetSummary:
     classes: list[tuple[str, str | None, str, int]]
     taxonomy: str
     unmapped: dict[str, int]
+    raw_taxonomy: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly form."""
         return {
             "name": self.name,
             "taxonomy": self.taxonomy,
+            "raw_taxonomy": self.raw_taxonomy,
             "splits": self.splits,
             "classes": [
                 {"class": c, "group": g, "split": s, "count": n} for c, g, s, n in self.classes
@@ -43,8 +48,17 @@ class DatasetSummary:
 
 
 def summarize(dataset: Dataset, taxonomy: str = "nuscenes-lt3d") -> DatasetSummary:
-    """Count scenes, samples and annotations per split, and annotations per class and split."""
+    """Count scenes, samples and annotations per split, and annotations per class and split.
+
+    Raises:
+        UnknownName: no such taxonomy, or the dataset has no class column of it.
+    """
     tax = load_taxonomy(taxonomy)
+    known = dataset.manifest.get("taxonomies")
+    if isinstance(known, list) and taxonomy not in known:
+        raise UnknownName(
+            f"dataset {dataset.name!r}: expected one of its taxonomies {known}, got {taxonomy!r}"
+        )
     col = f"class_{taxonomy.replace('-', '_')}"
     con = duckdb.connect()
     try:
@@ -85,6 +99,12 @@ def summarize(dataset: Dataset, taxonomy: str = "nuscenes-lt3d") -> DatasetSumma
     finally:
         con.close()
     classes = [(c, tax.group_of(c), s, counts.get((c, s), 0)) for c in tax.classes for s in splits]
+    raw = dataset.manifest.get("raw_taxonomy")
     return DatasetSummary(
-        dataset.name, splits, classes, taxonomy, {str(r): int(n) for r, n in unmapped_rows}
+        dataset.name,
+        splits,
+        classes,
+        taxonomy,
+        {str(r): int(n) for r, n in unmapped_rows},
+        str(raw) if raw is not None else None,
     )

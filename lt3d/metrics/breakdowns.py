@@ -3,7 +3,10 @@
 * confusion within each superclass: each prediction is matched (greedy by score, as the
   evaluator matches) to the nearest untaken GT of its superclass within 2 m; unmatched
   predictions are ignored; rows (GT class) are normalised;
-* AP per ego-distance bin: GT and predictions both restricted to the bin, then evaluated;
+* AP per ego-distance bin: GT and predictions both restricted to the bin, then evaluated; the
+  bins are 10 m wide and run, per class, over the class's whole evaluation range (the preset's
+  class range: 0-10, ..., 40-50 m for a 50 m class, 0-10, 10-20, 20-30 m for a 30 m one; the last
+  bin ends at the range), plus the full range (0-inf);
 * recall per visibility level and per superclass, at the TP threshold (2 m, LCA 0).
 """
 
@@ -16,7 +19,10 @@ from lt3d.metrics.evaluate import EvalResult, evaluate_boxes
 from lt3d.metrics.inputs import SplitGT
 from lt3d.metrics.matching import TP, greedy_match, processing_order
 
-DISTANCE_BINS_M = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (0.0, float("inf")))
+#: The width of the ego-distance bins (metres).
+DISTANCE_STEP_M = 10.0
+#: The full-range bin (every box the evaluation kept).
+FULL_RANGE_M = (0.0, float("inf"))
 VISIBILITY_LEVELS = ("v0-40", "v40-60", "v60-80", "v80-100")
 
 
@@ -67,19 +73,46 @@ def confusion(res: EvalResult, dist_th: float = 2.0) -> pa.Table:
     return pa.table(rows)
 
 
+def distance_bins(range_m: float, step_m: float = DISTANCE_STEP_M
+                  ) -> tuple[tuple[float, float], ...]:
+    """The bins ``[lo, hi)`` of a class evaluated up to ``range_m``, then the full range.
+
+    The bins are ``step_m`` wide, the last one ending at the range; :data:`FULL_RANGE_M` last.
+    """
+    if not (range_m > 0 and step_m > 0):
+        raise ValueError(f"expected a positive range and step, got {range_m} and {step_m}")
+    bins: list[tuple[float, float]] = []
+    k = 0
+    while k * step_m < range_m:
+        bins.append((k * step_m, min((k + 1) * step_m, range_m)))
+        k += 1
+    return (*bins, FULL_RANGE_M)
+
+
 def ap_by_distance(
-    res: EvalResult, split: SplitGT, bins: tuple[tuple[float, float], ...] = DISTANCE_BINS_M
+    res: EvalResult, split: SplitGT, bins: tuple[tuple[float, float], ...] | None = None
 ) -> pa.Table:
     """Per-class mean AP over the thresholds (LCA 0) in each ego-distance bin ``[lo, hi)``.
 
-    GT and predictions are both restricted to the bin. Rows (bin_lo_m, bin_hi_m, class_name,
-    num_gt, ap).
+    GT and predictions are both restricted to the bin, then evaluated. By default each class
+    gets :func:`distance_bins` of its evaluation range (the preset's class range, beyond which
+    the evaluation keeps no box), so every kept GT box lies in one finite bin of its class; each
+    distinct bin is evaluated once, for the classes whose range reaches into it. With ``bins``
+    given, every class gets those bins. Rows (bin_lo_m, bin_hi_m, class_name, num_gt, ap), by
+    bin (the full range last), then in the preset's class order.
     """
+    names = res.preset.class_names
+    if bins is None:
+        ranges = res.preset.class_range()
+        per_class = {c: set(distance_bins(ranges[c])) for c in names}
+    else:
+        per_class = {c: set(bins) for c in names}
+    every = sorted({b for bs in per_class.values() for b in bs},
+                   key=lambda b: (b == FULL_RANGE_M, b[0], b[1]))
     rows: dict[str, list[object]] = {
         k: [] for k in ("bin_lo_m", "bin_hi_m", "class_name", "num_gt", "ap")
     }
-    names = res.preset.class_names
-    for lo, hi in bins:
+    for lo, hi in every:
         p_in = (res.pred.ego_dist >= lo) & (res.pred.ego_dist < hi)
         g_in = (split.gt.ego_dist >= lo) & (split.gt.ego_dist < hi)
         sub_split = SplitGT(
@@ -93,6 +126,8 @@ def ap_by_distance(
         r = evaluate_boxes(res.pred.subset(p_in), sub_split, res.preset)
         kept_gt = r.gt  # already the GT kept by the filters
         for i, c in enumerate(names):
+            if (lo, hi) not in per_class[c]:
+                continue
             rows["bin_lo_m"].append(lo)
             rows["bin_hi_m"].append(hi)
             rows["class_name"].append(c)

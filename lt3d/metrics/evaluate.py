@@ -241,6 +241,38 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
     return res
 
 
+def gt_warnings(
+    split: SplitGT, preset: EvalPreset, where: str, gt_keep: NDArrayBool | None = None
+) -> list[str]:
+    """Why the metrics of an evaluation on this GT say nothing about the predictions.
+
+    Args:
+        split: the evaluated split's GT.
+        preset: the preset (its classes are the evaluated ones).
+        where: names the split in the messages, e.g. ``split 'val' of dataset 'lyft'``.
+        gt_keep: which GT boxes the filters kept (:attr:`EvalResult.gt_keep`), if known.
+
+    Returns:
+        One message when the split has no GT box of the evaluated classes (every AP is 0, as
+        the devkit computes it, whatever the predictions), or when the filters (class range,
+        points, bike racks) keep none; else nothing.
+    """
+    names = preset.class_names
+    if len(split.gt) == 0:
+        return [
+            f"{where} has no GT box of the {len(names)} classes the {preset.name} preset "
+            f"evaluates (taxonomy {preset.taxonomy}): every AP is 0 whatever the predictions; "
+            "check the raw categories' mapping (lt3d info DATASET; re-ingest with --taxonomy)"
+        ]
+    if gt_keep is not None and not gt_keep.any():
+        return [
+            f"{where}: none of its {len(split.gt)} GT boxes of the evaluated classes is kept "
+            "by the filters (class range, LiDAR/radar points, bike racks): every AP is 0 "
+            "whatever the predictions"
+        ]
+    return []
+
+
 def _dist_key(d: float) -> str:
     return str(float(d))
 

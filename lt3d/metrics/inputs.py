@@ -1,15 +1,18 @@
 """Evaluation inputs: the split's GT from the store and a nuScenes submission JSON.
 
-Both become :class:`~lt3d.metrics.boxes.EvalBoxes` in the devkit's list orders. Validation
-refuses what nuscenes-devkit 1.2.0 refuses, with errors that name the sample token and field
-(shared spec metrics.md 1.1 and 5), and also refuses zero-norm quaternions and non-positive sizes
-(the devkit accepts them and then crashes or computes on them). What the devkit accepts stays
-accepted with the same numbers: integer scores, NaN velocities, exactly 500 boxes, empty samples.
+Both become :class:`~lt3d.metrics.boxes.EvalBoxes` in the devkit's list orders. The submission
+is read by the one reader of the format, :func:`lt3d.io.submission.read_submission` (its
+docstring holds the rules, shared with ``lt3d detections import nusc``: what nuscenes-devkit
+1.2.0 refuses, with errors that name the sample token and field, plus zero-norm quaternions and
+non-positive sizes, which the devkit accepts and then crashes or computes on). Evaluation adds
+the devkit's rules about the split and the preset: every sample of the split and no other, at
+most ``max_boxes_per_sample`` boxes per sample, class and attribute names of the preset. What
+the devkit accepts stays accepted with the same numbers: integer and numeric-string scores, a
+missing score (-1), NaN velocities, exactly 500 boxes, empty samples.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,10 +23,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from lt3d.errors import InputError
+from lt3d.io.jsonparse.fastjson import SubmissionArrays
 from lt3d.io.parquet import read_columns
 from lt3d.io.store import Dataset, in_split
+from lt3d.io.submission import VALUE_CHECKS, positions_in_lists, read_submission
 from lt3d.metrics.boxes import EvalBoxes, ego_distance
-from lt3d.metrics.fastjson import FastPathError, SubmissionArrays, read_submission_arrays
 from lt3d.metrics.kernels import CHECKS, check_predictions
 from lt3d.metrics.presets import EvalPreset
 from lt3d.typing import NDArrayF64, NDArrayI64
@@ -271,50 +275,26 @@ class Submission:
     sample_order: list[int]
 
 
-def _float(v: Any, where: str, field: str, path: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise InputError(f"expected a number, got {v!r:.40}", file=path, record=where, field=field)
-    return float(v)
-
-
-def _score(box: dict[str, Any], where: str, path: str) -> float:
-    """The devkit's ``DetectionBox.deserialize``: -1.0 when absent, else ``float(value)``."""
-    if "detection_score" not in box:
-        return -1.0
-    v = box["detection_score"]
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        raise InputError(
-            f"expected a number, got {v!r:.40}", file=path, record=where, field="detection_score"
-        ) from None
-
-
 def load_submission(path: str | Path, split: SplitGT, preset: EvalPreset) -> Submission:
     """Read and validate a nuScenes detection submission against the split.
 
-    The file is read by the one-pass columnar reader (:mod:`lt3d.metrics.fastjson`); files it
-    cannot vouch for are re-read with Python's json, which also gives the exact error.
+    The file is read by :func:`lt3d.io.submission.read_submission` (the format's rules; the
+    one-pass compiled parser, and Python's json for the files it cannot vouch for).
 
     Raises:
-        InputError: malformed file, ``results`` not a mapping, no ``meta``, a split sample
-            missing, a sample not in the split, more than ``max_boxes_per_sample`` boxes, an
-            unknown class or attribute, NaN in score/translation/size/rotation, a zero-norm
-            quaternion, a non-positive size, a field of the wrong shape, a box whose
-            ``sample_token`` is not its results key. Each names the sample token (and the box
-            as ``token[i]``) and the field.
+        InputError: a file that breaks the format's rules (malformed, ``results`` not a mapping,
+            no ``meta``, a field of the wrong shape, NaN in score/translation/size/rotation, a
+            zero-norm quaternion, a non-positive size, a box whose ``sample_token`` is not its
+            results key, ...), a split sample missing, a sample not in the split, more than
+            ``max_boxes_per_sample`` boxes, an unknown class or attribute. Each names the sample
+            token (and the box as ``token[i]``) and the field.
     """
-    path = str(path)
-    try:
-        arrays = read_submission_arrays(path)
-        if arrays.meta is None or len(set(arrays.sample_keys)) != len(arrays.sample_keys):
-            raise FastPathError("meta or duplicate keys: use the exact reader")
-        return _from_arrays(arrays, split, preset, path)
-    except FastPathError:
-        pass
-    except OSError as exc:
-        raise InputError(f"cannot read submission: {exc.strerror}", file=path) from None
-    return _load_slow(path, split, preset)
+    return _from_arrays(read_submission(path), split, preset, str(path))
+
+
+def _load_slow(path: str, split: SplitGT, preset: EvalPreset) -> Submission:
+    """:func:`load_submission` through the exact reader only (same result, slower)."""
+    return _from_arrays(read_submission(path, fast=False), split, preset, str(path))
 
 
 def _prediction_boxes(
@@ -359,8 +339,9 @@ def boxes_from_detections(
 
     Classes of ``taxonomy`` are translated to the preset's taxonomy through the raw categories
     (:func:`lt3d.taxonomy.class_translation`); boxes of classes without a counterpart are
-    dropped. Samples of the split without detections are empty; a sample outside the split is an
-    error.
+    dropped. Attributes are the preset's (null is ''), as in a submission: the entry scores as
+    its nuScenes export does. Samples of the split without detections are empty; a sample
+    outside the split or an attribute the preset does not know is an error.
     """
     from lt3d.taxonomy import class_translation
 
@@ -381,6 +362,7 @@ def boxes_from_detections(
     if len(unknown):
         raise InputError(f"unknown class {names[int(unknown[0])]!r}", file=origin,
                          record=tokens[int(unknown[0])], field="class_name")
+    attr = _attribute_codes(table, preset, origin, tokens)
     sample = np.array([index[t] for t in tokens], dtype=np.int64)
     # The devkit's concatenation order: split sample order, then list order.
     order = np.lexsort((table.column("detection_index").to_numpy(), sample))
@@ -399,7 +381,7 @@ def boxes_from_detections(
     boxes = _prediction_boxes(
         s, np.arange(n, dtype=np.int64) - first, cls[order], col("score")[:, 0], xyz,
         col("width_m", "length_m", "height_m"), col("qw", "qx", "qy", "qz"),
-        col("vx_m_per_s", "vy_m_per_s"), np.full(n, -1, dtype=np.int64), split, origin,
+        col("vx_m_per_s", "vy_m_per_s"), attr[order], split, origin,
     )
     per = np.bincount(s, minlength=len(split.sample_tokens)) if n else np.zeros(1)
     if per.max(initial=0) > preset.max_boxes_per_sample:
@@ -409,6 +391,35 @@ def boxes_from_detections(
                          field="sample_token")
     return Submission(meta={"source": origin}, boxes=boxes,
                       sample_order=list(range(len(split.sample_tokens))))
+
+
+def _attribute_codes(
+    table: pa.Table, preset: EvalPreset, origin: str, tokens: list[str]
+) -> NDArrayI64:
+    """(N,) index into the preset's attributes of each row's ``attribute_name`` (-1: none)."""
+    if "attribute_name" not in table.column_names:
+        return np.full(table.num_rows, -1, dtype=np.int64)
+    col = table.column("attribute_name").combine_chunks()
+    col = col.cast(pa.string()) if pa.types.is_dictionary(col.type) else col
+    enc = col.dictionary_encode()
+    lookup = {a: i for i, a in enumerate(preset.attributes)}
+    lookup[""] = -1
+    words = enc.dictionary.to_pylist()
+    codes = np.array([lookup.get(w, -2) for w in words] + [-1], dtype=np.int64)
+    idx = enc.indices.fill_null(len(words)).to_numpy(zero_copy_only=False)
+    out = np.asarray(codes[idx], dtype=np.int64)
+    bad = np.flatnonzero(out == -2)
+    if len(bad):
+        i = int(bad[0])
+        index = table.column("detection_index")[i].as_py()
+        raise InputError(
+            f"unknown attribute_name {col[i].as_py()!r}; expected '' or one of "
+            f"{list(preset.attributes)}",
+            file=origin,
+            record=f"{tokens[i]}[{index}]",
+            field="attribute_name",
+        )
+    return out
 
 
 def _check_samples(keys: list[str], split: SplitGT, path: str) -> dict[str, int]:
@@ -455,8 +466,7 @@ def _from_arrays(
             record=keys[int(over[0])],
             field="results",
         )
-    starts = np.concatenate([[0], np.cumsum(per_sample)[:-1]]).astype(np.int64)
-    iis = np.arange(n, dtype=np.int64) - starts[a.box_sample]
+    iis = positions_in_lists(a)
 
     def where(i: int) -> str:
         return f"{keys[int(a.box_sample[i])]}[{int(iis[i])}]"
@@ -491,120 +501,8 @@ def _from_arrays(
     return Submission(meta=meta, boxes=boxes, sample_order=[index[k] for k in keys])
 
 
-def _load_slow(path: str, split: SplitGT, preset: EvalPreset) -> Submission:
-    """The exact reader: Python's json, one object per box (slow; odd files only)."""
-    try:
-        with open(path, "rb") as f:
-            doc = json.loads(f.read())
-    except OSError as exc:
-        raise InputError(f"cannot read submission: {exc.strerror}", file=path) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"malformed JSON: {exc}", file=path) from None
-    if not isinstance(doc, dict):
-        raise InputError(f"expected a JSON object, got {type(doc).__name__}", file=path)
-    if "meta" not in doc:
-        raise InputError("submission has no 'meta'", file=path, field="meta")
-    results = doc.get("results")
-    if not isinstance(results, dict):
-        raise InputError(
-            f"expected 'results' to map sample tokens to box lists, got {type(results).__name__}",
-            file=path,
-            field="results",
-        )
-    index = _check_samples(list(results), split, path)
-    classes = {c: i for i, c in enumerate(preset.class_names)}
-    attrs = {a: i for i, a in enumerate(preset.attributes)}
-    n = sum(len(v) if isinstance(v, list) else 0 for v in results.values())
-    sample = np.empty(n, dtype=np.int64)
-    iis = np.empty(n, dtype=np.int64)
-    cls = np.empty(n, dtype=np.int64)
-    score = np.empty(n)
-    xyz = np.empty((n, 3))
-    wlh = np.empty((n, 3))
-    quat = np.empty((n, 4))
-    vel = np.empty((n, 2))
-    attr = np.empty(n, dtype=np.int64)
-    k = 0
-    order: list[int] = []
-    vec = {"translation": (3, xyz), "size": (3, wlh), "rotation": (4, quat), "velocity": (2, vel)}
-    for token, boxes in results.items():
-        s = index[token]
-        order.append(s)
-        if not isinstance(boxes, list):
-            raise InputError(
-                f"expected a list of boxes, got {type(boxes).__name__}",
-                file=path,
-                record=token,
-                field="results",
-            )
-        if len(boxes) > preset.max_boxes_per_sample:
-            raise InputError(
-                f"expected at most {preset.max_boxes_per_sample} boxes per sample, "
-                f"got {len(boxes)}",
-                file=path,
-                record=token,
-                field="results",
-            )
-        for i, b in enumerate(boxes):
-            where = f"{token}[{i}]"
-            if not isinstance(b, dict):
-                raise InputError(
-                    f"expected a box object, got {type(b).__name__}", file=path, record=where
-                )
-            if "sample_token" in b and b["sample_token"] != token:
-                raise InputError(
-                    f"expected the box's results key {token!r}, got {b['sample_token']!r:.80} "
-                    "(the devkit would score the box against that sample's GT)",
-                    file=path,
-                    record=where,
-                    field="sample_token",
-                )
-            for field, (length, arr) in vec.items():
-                v = b.get(field)
-                if not isinstance(v, list) or len(v) != length:
-                    raise InputError(
-                        f"expected {length} numbers, got {v!r:.60}",
-                        file=path,
-                        record=where,
-                        field=field,
-                    )
-                arr[k] = [_float(x, where, field, path) for x in v]
-            name = b.get("detection_name")
-            if name not in classes:
-                raise InputError(
-                    f"unknown detection_name {name!r}; expected one of {list(classes)}",
-                    file=path,
-                    record=where,
-                    field="detection_name",
-                )
-            a = b.get("attribute_name", "")
-            if a != "" and a not in attrs:
-                raise InputError(
-                    f"unknown attribute_name {a!r}; expected '' or one of {list(attrs)}",
-                    file=path,
-                    record=where,
-                    field="attribute_name",
-                )
-            sample[k] = s
-            iis[k] = i
-            cls[k] = classes[name]
-            attr[k] = attrs[a] if a != "" else -1
-            score[k] = _score(b, where, path)
-            k += 1
-    boxes_ = _prediction_boxes(sample, iis, cls, score, xyz, wlh, quat, vel, attr, split, path)
-    meta = doc["meta"] if isinstance(doc["meta"], dict) else {"meta": doc["meta"]}
-    return Submission(meta=meta, boxes=boxes_, sample_order=order)
-
-
-_CHECK_ERRORS = {
-    "score": ("detection_score", "expected a finite score, got NaN or inf"),
-    "translation": ("translation", "expected finite numbers, got NaN/inf"),
-    "size": ("size", "expected finite numbers, got NaN/inf"),
-    "size_positive": ("size", "expected positive sizes"),
-    "rotation": ("rotation", "expected finite numbers, got NaN/inf"),
-    "rotation_norm": ("rotation", "expected a non-zero quaternion, got norm 0"),
-    "velocity": ("velocity", "expected finite numbers or NaN, got inf"),
-}
+# The same checks as the reader's (a cache entry does not go through it), with its messages.
+_CHECK_ERRORS = {name: (field, message) for name, field, message in VALUE_CHECKS}
 
 
 def _check_values(b: EvalBoxes, bad: NDArrayI64, split: SplitGT, path: str) -> None:

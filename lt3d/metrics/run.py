@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 
@@ -9,10 +10,12 @@ import pyarrow as pa
 
 from lt3d.errors import InputError
 from lt3d.io.store import Store
-from lt3d.metrics.evaluate import EvalResult, evaluate_boxes
+from lt3d.metrics.evaluate import EvalResult, evaluate_boxes, gt_warnings
 from lt3d.metrics.inputs import boxes_from_detections, load_split_gt, load_submission
 from lt3d.metrics.outputs import check_output_dir, write_evaluation
 from lt3d.metrics.presets import load_preset
+
+log = logging.getLogger(__name__)
 
 
 def run_evaluate(
@@ -31,6 +34,10 @@ def run_evaluate(
 
     ``out_dir`` is replaced as a whole by the outputs (:func:`~lt3d.metrics.outputs.
     write_evaluation`): it must be absent, empty or an earlier evaluation's output.
+
+    When the split's GT has no box of the evaluated classes (or the filters keep none), the
+    metrics say nothing: that is logged as a warning and listed under the summary's
+    ``warnings`` key (absent when there is none; :func:`~lt3d.metrics.evaluate.gt_warnings`).
     """
     if out_dir is not None:
         check_output_dir(out_dir)  # before the work: a file or a user's folder is refused
@@ -62,6 +69,11 @@ def run_evaluate(
     res.summary["eval_time"] = time.perf_counter() - t0
     res.summary["meta"] = meta
     res.summary["dataset"] = {"name": ds.name, "fingerprint": ds.fingerprint, "split": split}
+    warnings = gt_warnings(gt, p, f"split {split!r} of dataset {ds.name!r}", res.gt_keep)
+    for w in warnings:
+        log.warning("%s", w)
+    if warnings:
+        res.summary["warnings"] = warnings
     if out_dir is not None:
         write_evaluation(res, gt, out_dir, breakdowns)
     return res

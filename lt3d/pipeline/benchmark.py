@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from lt3d.config import BenchmarkConfig
 from lt3d.errors import LT3DError
@@ -24,6 +24,9 @@ from lt3d.fusion.params import resolve_params
 from lt3d.io.store import Store
 from lt3d.pipeline.registry import Registry, StageRecord, new_run_id
 from lt3d.pipeline.stages import SCENE_STAGES, StageResult, Step, run_step
+
+if TYPE_CHECKING:
+    from lt3d.reports.duck import CheckResult, Scope
 
 log = logging.getLogger(__name__)
 
@@ -193,17 +196,35 @@ class BenchmarkRun:
                                str(result.ref["detections"]), result.key, summary,
                                result.ref.get("calibration"))
 
+    def check_scope(self) -> Scope:
+        """What :meth:`check` checks: this run's dataset and the artifacts of its stages so far.
+
+        A :class:`lt3d.reports.duck.Scope`: the ingested dataset, and the keys of every stage
+        result recorded (detection and fused entries, evaluations; the others are not views).
+        Artifacts of other runs in the store are left out (``lt3d check`` checks them all).
+        """
+        from lt3d.reports.duck import Scope
+
+        ing = self.results.get("ingest")
+        return Scope(datasets=frozenset([str(ing.ref["dataset"])] if ing else []),
+                     keys=frozenset(r.key for r in self.results.values()))
+
     def check(self, stage: str) -> None:
-        """Run the data checks after a stage; raise :class:`CheckFailed` on offending rows."""
+        """Run the data checks after a stage on this run's artifacts (:meth:`check_scope`).
+
+        Raises:
+            CheckFailed: a check returned rows; the message names each check, its rows, the
+                entries (or dataset) they are in and the command that fixes them.
+        """
         if not self.cfg.report.checks:
             return
         from lt3d.reports.duck import run_checks
 
         t0 = time.perf_counter()
-        results = run_checks(self.store)
+        results = run_checks(self.store, scope=self.check_scope())
         failed = [c for c in results if not c.passed]
         status = "failed" if failed else "passed"
-        reason = "; ".join(f"{c.name}: {c.num_rows} rows" for c in failed) or (
+        reason = "; ".join(_check_failure(c, self.cfg.name) for c in failed) or (
             f"{len(results)} checks")
         Registry(self.store).add_stage(self.run_id, StageRecord(
             "check", f"check:{stage}", None, status, reason, time.perf_counter() - t0, {}))
@@ -211,17 +232,50 @@ class BenchmarkRun:
             raise CheckFailed(f"data checks failed after {stage}: {reason}")
 
     def finish(self, error: BaseException | None = None) -> None:
-        """Close the run as ``completed`` (or ``failed`` with the error)."""
+        """Close the run as ``completed`` (or ``failed`` with the error), then write its page.
+
+        The run's status and end time are recorded first. Then, when the run has a report, its
+        own page is rendered into ``<store>/runs/<run_id>/`` from the report stage's shared
+        folder and the run's record as it now is (:func:`lt3d.reports.html.write_run_report`:
+        no figure is drawn again), so the page shows the run's real status, end time and
+        stages, a cached re-run's included; that page is the run's ``report_path``. A report
+        folder without a shared document (a stand-in writer's, in tests) is pointed at as it
+        is. When the page cannot be written, a completed run is recorded as ``failed`` with
+        that error, which is raised.
+        """
         ing = self.results.get("ingest")
         dets = {s: r.key for s, r in self.results.items() if r.stage == "detect"}
         rep = self.results.get("report")
-        Registry(self.store).finish_run(
+        shared = Path(rep.ref.get("dir") or Path(rep.ref["html"]).parent) if rep else None
+        page: Path | None = None
+        if shared is not None:
+            from lt3d.reports.html import has_document, run_page_dir
+
+            if has_document(shared):
+                page = run_page_dir(self.store, self.run_id) / "report.html"
+        reg = Registry(self.store)
+        reg.finish_run(
             self.run_id, "failed" if error else "completed",
             dataset=ing.ref["dataset"] if ing else None,
             fingerprint=ing.ref["fingerprint"] if ing else None,
             calibrate_split=self.cfg.splits.calibrate, evaluate_split=self.cfg.splits.evaluate,
             detector_keys=dets or None, error=repr(error)[:2000] if error else None,
-            report_path=rep.ref["html"] if rep else None)
+            report_path=str(page) if page else rep.ref["html"] if rep else None)
+        if page is None or shared is None:
+            return
+        from lt3d.io import faults
+        from lt3d.reports.html import write_run_report
+
+        faults.SLOT[0] = "finish"  # the run's end, after its last stage
+        try:
+            write_run_report(self.store, self.run_id, shared, page.parent)
+        except (LT3DError, OSError, ValueError) as exc:
+            if error is not None:  # the run failed already: keep that error
+                log.error("run %s: its report page could not be written: %s", self.run_id, exc)
+                return
+            reg.finish_run(self.run_id, "failed",
+                           error=f"report page {page}: {exc!r}"[:2000])
+            raise
 
     def table(self, preset: str | None = None) -> list[dict[str, Any]]:
         """The method table: one row per method with its headline figures under ``preset``."""
@@ -232,6 +286,37 @@ class BenchmarkRun:
                 rows.append({"method": r.ref["method"], **r.ref["headline"]})
         order = {m: i for i, m in enumerate(self.cfg.fusion.methods)}
         return sorted(rows, key=lambda row: order.get(str(row["method"]), 99))
+
+
+def _check_failure(result: CheckResult, config: str, most: int = 3) -> str:
+    """One failed check as text: its rows, the entries or dataset they are in, and the fix.
+
+    The fix is the check's own ``fix`` column where it has one, else removing the entry (a
+    re-run computes it again) or re-ingesting the dataset.
+    """
+    rows = result.rows
+    text = f"{result.name}: {result.num_rows} rows"
+    names = rows.column_names
+    if "detector_key" in names:
+        keys = sorted({str(k) for k in rows.column("detector_key").to_pylist()})
+        domains: dict[str, str] = {}
+        if "score_domain" in names:
+            for k, d in zip(rows.column("detector_key").to_pylist(),
+                            rows.column("score_domain").to_pylist(), strict=True):
+                domains.setdefault(str(k), str(d))
+        shown = [f"{k} (score_domain {domains[k]})" if k in domains else k for k in keys[:most]]
+        text += f" in entr{'y' if len(keys) == 1 else 'ies'} {', '.join(shown)}"
+        text += f" and {len(keys) - most} more" if len(keys) > most else ""
+        if "fix" in names:
+            fixes = list(dict.fromkeys(str(f) for f in rows.column("fix").to_pylist()))
+        else:
+            fixes = [f"lt3d detections rm {k} (a re-run computes it again)" for k in keys]
+        text += "; fix: " + "; ".join(fixes[:most]) + (" ..." if len(fixes) > most else "")
+    elif "dataset" in names:
+        datasets = sorted({str(d) for d in rows.column("dataset").to_pylist()})
+        text += f" in dataset {', '.join(datasets)}; fix: ingest it again " \
+                f"(lt3d benchmark {config} --force ingest)"
+    return text
 
 
 SceneMap = Callable[[Callable[[str], str], list[str]], Iterable[str]]

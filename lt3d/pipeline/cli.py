@@ -41,14 +41,32 @@ def _fmt(v: Any, digits: int = 3) -> str:
     return str(v)
 
 
+def _pct(v: Any) -> str:
+    """A figure in percent; ``-`` when the preset has none, ``n/a`` when undefined (NaN)."""
+    if v is None:
+        return "-"
+    return "n/a" if v != v else f"{100 * float(v):.1f}"
+
+
 def method_table(rows: list[dict[str, Any]], title: str) -> Table:
-    """The method table (mAP figures in percent)."""
+    """The method table (mAP figures in percent).
+
+    Columns: the method, ``detections`` (when the rows say whether they are simulated), the
+    :data:`HEADLINE` figures, then any other figure the rows carry (``nuScenes mAP`` ...), in
+    the order the rows give them.
+    """
+    extra = list(dict.fromkeys(k for r in rows for k in r
+                               if k not in (*HEADLINE, "method", "detections")))
+    sims = any("detections" in r for r in rows)
     t = Table(title=title, title_justify="left")
     t.add_column("method")
-    for c in HEADLINE:
+    if sims:
+        t.add_column("detections")
+    for c in (*HEADLINE, *extra):
         t.add_column(c.replace("mAP_H ", "mAP_H@"), justify="right")
     for r in rows:
-        t.add_row(str(r["method"]), *[_fmt(r.get(c), 1) for c in HEADLINE])
+        sim = [str(r.get("detections", "-"))] if sims else []
+        t.add_row(str(r["method"]), *sim, *[_pct(r.get(c)) for c in (*HEADLINE, *extra)])
     return t
 
 
@@ -223,19 +241,76 @@ def _interrupted_line(run_id: str, sig: str) -> str:
             "to resume")
 
 
+def _presets(info: dict[str, Any]) -> list[str]:
+    """The run's evaluated presets: ``lt3d`` first, then the config's order."""
+    have = {m["preset"] for m in info["methods"]}
+    cfg = json.loads(info.get("config_json") or "{}")
+    order = list((cfg.get("evaluation") or {}).get("presets") or ())
+    return [p for p in dict.fromkeys(["lt3d", *order, *sorted(have)]) if p in have]
+
+
+def _empty_groups(eval_dir: Path, summary: dict[str, Any]) -> list[str]:
+    """The frequency groups with no GT in an evaluation (its ``eval_gt.parquet``)."""
+    import pyarrow.parquet as pq
+
+    path = eval_dir / "eval_gt.parquet"
+    groups = summary.get("groups") or {}
+    if not path.is_file() or not groups:
+        return []
+    have = set(pq.read_table(path, columns=["class_name"]).column("class_name").to_pylist())
+    return [g for g in ("Many", "Medium", "Few")
+            if g in groups and not have & set(groups[g].get("classes") or ())]
+
+
 def _rows(info: dict[str, Any], st: Any) -> list[dict[str, Any]]:
+    """Per method: the headline figures of the run's presets.
+
+    Those of the ``lt3d`` preset (else the first preset), then mAP and NDS of every other preset
+    the run evaluated (``nuScenes mAP``, ``nuScenes NDS``). A frequency group with no GT in
+    the evaluated split is NaN (printed ``n/a``), not the 0 its mean is by the devkit's
+    convention.
+    """
     from lt3d.pipeline.stages import headline
 
-    cfg = json.loads(info["config_json"])
-    preset = cfg["evaluation"]["presets"][0]
-    order = {m: i for i, m in enumerate(cfg["fusion"]["methods"])}
-    rows = []
-    for m in info["methods"]:
-        if m["preset"] != preset:
-            continue
-        path = Path(st.root) / "evaluations" / m["evaluation_key"] / "metrics_summary.json"
-        rows.append({"method": m["method"], **headline(json.loads(path.read_text()))})
-    return sorted(rows, key=lambda r: order.get(r["method"], 99))
+    presets = _presets(info)
+    cfg = json.loads(info.get("config_json") or "{}")
+    order = {m: i for i, m in enumerate((cfg.get("fusion") or {}).get("methods") or ())}
+    rows: dict[str, dict[str, Any]] = {}
+    for preset in presets:
+        for m in info["methods"]:
+            if m["preset"] != preset:
+                continue
+            ev = Path(st.root) / "evaluations" / m["evaluation_key"]
+            summary = json.loads((ev / "metrics_summary.json").read_text())
+            row = rows.setdefault(m["method"], {"method": m["method"]})
+            if preset == presets[0]:
+                figures = headline(summary)
+                for g in _empty_groups(ev, summary):
+                    figures[g] = float("nan")
+                row.update(figures)
+            else:
+                label = _PRESET_LABELS.get(preset, preset)
+                row[f"{label} mAP"] = float(summary["mean_ap"])
+                row[f"{label} NDS"] = float(summary["nd_score"])
+    return sorted(rows.values(), key=lambda r: order.get(r["method"], 99))
+
+
+_PRESET_LABELS = {"nuscenes": "nuScenes"}
+
+
+def _simulated(info: dict[str, Any], st: Any, rows: list[dict[str, Any]]) -> list[str]:
+    """Mark each row's ``detections`` (SIMULATED or not); the simulated detectors' names."""
+    from lt3d.reports.html import provenance
+
+    keys = {m["method"]: m["detections_key"] for m in info["methods"]}
+    names: set[str] = set()
+    for r in rows:
+        p = provenance(st, [keys[r["method"]]]) if r["method"] in keys else None
+        r["detections"] = p.status if p is not None else "unknown"
+        names.update(p.simulated if p is not None else ())
+    recorded = json.loads(info.get("detector_keys") or "{}")
+    names.update(provenance(st, sorted(set(recorded.values()))).simulated)
+    return sorted(names)
 
 
 def _print_run(info: dict[str, Any], st: Any, wall: float | None = None) -> None:
@@ -246,10 +321,16 @@ def _print_run(info: dict[str, Any], st: Any, wall: float | None = None) -> None
     cached = sum(1 for s in stages if s["status"] == "cached")
     console.print(f"{computed} stages computed, {cached} from the cache"
                   + (f"; wall time {wall:.1f} s" if wall is not None else ""))
-    cfg = json.loads(info["config_json"])
-    console.print(method_table(_rows(info, st), f"methods on {info['dataset']} "
-                               f"{info['evaluate_split']} (preset "
-                               f"{cfg['evaluation']['presets'][0]}; mAP in %)"))
+    rows = _rows(info, st)
+    sims = _simulated(info, st, rows)
+    presets = _presets(info)
+    console.print(method_table(rows, f"methods on {info['dataset']} {info['evaluate_split']} "
+                               f"(preset{'s' if len(presets) > 1 else ''} "
+                               f"{', '.join(presets) or 'none'}; mAP in %)"))
+    if sims:
+        console.print(f"[bold red]SIMULATED[/]: these detections come from simulated detectors "
+                      f"({', '.join(sims)}); the figures are not results of a real detector.",
+                      soft_wrap=True)
     if info.get("report_path"):
         console.print(f"report: {info['report_path']}")
 
@@ -346,8 +427,11 @@ def runs_compare(
     regressions = [r for r in rows if r["regression"]]
     changed = [r for r in rows if r["delta"] is not None and r["delta"] != 0]
     shown = rows if all_rows else (regressions or changed)
-    t = Table(title=f"{b} vs {a}: {len(regressions)} regressions beyond {threshold}, "
-                    f"{len(changed)} changed values of {len(rows)}", title_justify="left")
+    # One line, not a table title (rich would wrap that to the table's width).
+    console.print(f"A {a} -> B {b} (A is the baseline; delta = B - A): {len(regressions)} "
+                  f"regressions beyond {threshold}, {len(changed)} changed values of "
+                  f"{len(rows)}", highlight=False, soft_wrap=True)
+    t = Table()
     for c in ("method", "preset", "metric", "class / group", "lca", "A", "B", "delta", ""):
         t.add_column(c)
     for r in shown[:200]:

@@ -2,9 +2,9 @@
 
 What a store holds, by folder: ``datasets/<name>/``, ``sources/<key>/``, ``detections/<key>/``,
 ``evaluations/<key>/``, ``reports/<key>/`` (folders with a file record, see
-:mod:`lt3d.io.integrity`), ``calibration/<key>.json``, ``ablation/<key>.json`` (single JSON
-files written atomically), ``artifacts/`` (small pipeline records), ``registry.duckdb`` and
-``.locks/``.
+:mod:`lt3d.io.integrity`), ``runs/<run_id>/`` (a run's report page),
+``calibration/<key>.json``, ``ablation/<key>.json`` (single JSON files written atomically),
+``artifacts/`` (small pipeline records), ``registry.duckdb`` and ``.locks/``.
 
 Debris is what a writer leaves when it dies before committing: staging folders
 (``.*.staging-*``, ``<key>.partial``), moved-aside folders (``.trash-*``) and temporary files
@@ -30,7 +30,7 @@ from lt3d.io.store import Store
 
 #: Folders of committed artifact folders -> the lock kind of their keys.
 FOLDER_KINDS = {"datasets": "dataset", "sources": "dataset", "detections": "detections",
-                "evaluations": "evaluation", "reports": "report"}
+                "evaluations": "evaluation", "reports": "report", "runs": "report"}
 #: Folders of single-file JSON artifacts -> the lock kind.
 FILE_KINDS = {"calibration": "calibration", "ablation": "ablation"}
 _DEBRIS_RE = re.compile(r"^\.(.+?)\.(staging|tmp|trash)-|^\.trash-(.+)-[0-9a-f]{8}$")
@@ -110,11 +110,15 @@ def scan(store: Store, *, deep: bool = False) -> list[Finding]:
 
 
 def referenced_keys(store: Store) -> set[str]:
-    """Every artifact key a run of the registry recorded, and the inputs those entries name."""
+    """Every key a run of the registry recorded, the inputs those entries name, the run ids.
+
+    A run's own report page is ``runs/<run_id>/``.
+    """
     from lt3d.pipeline.registry import Registry
 
     keys: set[str] = set()
     with Registry(store).read() as con:
+        keys.update(str(r) for (r,) in con.execute("select run_id from runs").fetchall())
         for (key,) in con.execute("select distinct key from run_stages where key is not null"
                                   ).fetchall():
             keys.add(str(key))

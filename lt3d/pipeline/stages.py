@@ -41,8 +41,8 @@ from lt3d.io.store import Store, staged_dir, write_json_atomic, write_manifest
 log = logging.getLogger(__name__)
 
 #: Bumped when a stage's output for the same inputs changes.
-STAGE_VERSIONS = {"ingest": 1, "detect": 1, "calibrate": 1, "fuse": 1, "evaluate": 1,
-                  "ablate": 2, "report": 2}
+STAGE_VERSIONS = {"ingest": 2, "detect": 1, "calibrate": 1, "fuse": 1, "evaluate": 2,
+                  "ablate": 2, "report": 3}
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,31 @@ def _ingest_inputs(params: Mapping[str, Any]) -> dict[str, Any]:
                 for chunk in iter(lambda: f.read(1 << 22), b""):
                     digest.update(chunk)
         inputs["tables"] = digest.hexdigest()[:16]
+        if source.get("splits"):
+            inputs["splits"] = _splits_digest(Path(source["splits"]))
     return inputs
+
+
+def _splits_digest(path: Path) -> str:
+    """SHA-256 (first 16 hex) of a nuScenes source's split-lists file (part of the ingest key)."""
+    from lt3d.io.store import file_digest
+
+    try:
+        return file_digest(path)[:16]
+    except OSError as exc:
+        raise InputError(f"cannot read the split lists: {exc.strerror or exc}", file=str(path),
+                         field="dataset.source.splits") from None
+
+
+def _split_lists(path: Path) -> Any:
+    """The :class:`lt3d.data.SplitLists` of a split-lists JSON file (``lt3d ingest --splits``)."""
+    from lt3d.data import SplitLists
+
+    try:
+        return SplitLists.from_doc(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise InputError(f"expected a split-lists JSON file ({exc})", file=str(path),
+                         field="dataset.source.splits") from None
 
 
 def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
@@ -207,7 +231,9 @@ def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
             version = json.loads((final / "lt3d_synth.json").read_text())["version"]
             res = ingest_nuscenes(final, version, store, name=name)
         else:
+            splits = source.get("splits")
             res = ingest_nuscenes(source["dataroot"], source["version"], store, name=name,
+                                  splits=_split_lists(Path(splits)) if splits else None,
                                   sweeps=bool(source.get("sweeps")),
                                   check_files=bool(source.get("check_files")))
         fingerprint = store.open_dataset(name).fingerprint
@@ -570,9 +596,14 @@ def ablate(step: Step, upstream: Upstream, store: Store) -> StageResult:
 
 # -- report ----------------------------------------------------------------------------------
 def report(step: Step, upstream: Upstream, store: Store) -> StageResult:
-    """The HTML + Markdown report of the run's evaluations, in ``<store>/reports/<key>/``.
+    """The shared part of the run's report, in ``<store>/reports/<key>/``.
 
-    Key: every evaluation key of the run and the report version; an unchanged re-run finds it.
+    Key: every evaluation key of the run (and the ablation's) and the report version; an
+    unchanged re-run finds it. Its content depends on those keys only: the document, its
+    figures and a page of that shared part, which names no run (see :mod:`lt3d.reports.html`).
+    Each run's own page (its status, end time and stages) is rendered from it when the run
+    ends (:meth:`lt3d.pipeline.benchmark.BenchmarkRun.finish`), so a cached re-run gets its
+    own page. ``ref``: ``dir`` (the folder), ``html`` and ``markdown`` (the shared page).
     """
     t0 = time.perf_counter()
     p = step.params
@@ -596,13 +627,15 @@ def report(step: Step, upstream: Upstream, store: Store) -> StageResult:
                     raise LT3DError("no report writer registered")
                 writer(store, str(p["run_id"]), final)
     return _result(step, store, p, key, status, t0, inputs,
-                   {"html": str(final / "report.html"), "markdown": str(final / "report.md")})
+                   {"dir": str(final), "html": str(final / "report.html"),
+                    "markdown": str(final / "report.md")})
 
 
 def _default_report_writer(store: Store, run_id: str, out_dir: Path) -> None:
-    from lt3d.reports.html import write_report
+    """The shared part of ``run_id``'s report (:func:`lt3d.reports.html.write_shared_report`)."""
+    from lt3d.reports.html import write_shared_report
 
-    write_report(store, run_id, out_dir)
+    write_shared_report(store, run_id, out_dir)
 
 
 #: The report writer (replaceable in tests); ``write(store, run_id, out_dir)``.

@@ -121,6 +121,20 @@ def sql(
         print_table(result, max_rows=max_rows)
 
 
+def _print_entries(rows: pa.Table) -> None:
+    """One plain line per cache entry with offending rows: its key, row count and fix."""
+    if "detector_key" not in rows.column_names:
+        return
+    keys = rows.column("detector_key").to_pylist()
+    fixes = rows.column("fix").to_pylist() if "fix" in rows.column_names else [None] * len(keys)
+    first_fix: dict[str, Any] = {}
+    for k, f in zip(keys, fixes, strict=True):
+        first_fix.setdefault(k, f)
+    for k, f in first_fix.items():
+        console.print(f"  entry {k}: {keys.count(k)} rows" + (f"; fix: {f}" if f else ""),
+                      highlight=False, soft_wrap=True, markup=False)
+
+
 @app.command()
 def check(
     store: StoreOpt = None,
@@ -157,6 +171,7 @@ def check(
         console.print(f"{mark} {r.name}: {r.num_rows} rows")
         if not r.passed:
             print_table(r.rows, max_rows=max_rows)
+            _print_entries(r.rows)
     failed = [r.name for r in results if not r.passed]
     if failed:
         console.print(f"{len(failed)} of {len(results)} checks failed: {', '.join(failed)}")
@@ -171,7 +186,7 @@ def report(
     store: StoreOpt = None,
     out: Annotated[
         Path | None,
-        typer.Option("--out", help="Report folder (default: <store>/reports/<run_id>)."),
+        typer.Option("--out", help="Report folder (default: <store>/runs/<run_id>)."),
     ] = None,
 ) -> None:
     """Write a run's HTML report (self-contained) and its Markdown twin; print the HTML path."""

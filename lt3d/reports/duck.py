@@ -12,12 +12,20 @@ it yet):
 * ``samples``, ``sensors``, ``annotations``: the dataset tables, ``dataset`` first, union over
   every dataset of the store;
 * ``detection_entries``: one row per committed detection cache entry (``.partial`` staging
-  folders are ignored);
+  folders are ignored), with its ``score_domain`` (the manifest's, ``[0, 1]`` where it declares
+  none) and, for an import, its ``import_format``;
 * ``detections``: every 3D detection of every entry, fused ones included, with
   ``detector_key``, ``detector`` (the manifest's detector name), ``dataset``, ``split``;
 * ``detections_2d``: the 2D detections, with the same entry columns;
 * ``fused``: the ``detections`` rows of entries whose detector name starts with ``fused-``, with
   ``method`` (the fusion method of the entry's config, else the name without ``fused-``);
+* ``fusion_provenance``: one row per LiDAR detection of each fused entry (the per-scene
+  ``provenance.parquet`` side tables, :mod:`lt3d.fusion.provenance`): ``detector_key``,
+  ``method``, ``dataset``, ``split``, ``scene_token``, then the provenance columns (``outcome``:
+  fused / relabelled / unmatched / passthrough / suppressed; the matched camera, 2D detection,
+  IoU or distance); joins ``fused`` on ``(detector_key, sample_token, detection_index)``
+  (suppressed rows have no fused row). Fused entries made before provenance was stored have no
+  rows here;
 * ``evaluations``: one row per ``<store>/evaluations/<key>/`` (from ``metrics_summary.json``);
 * ``eval_detections``, ``eval_gt``, ``eval_details`` and ``breakdown_confusion``,
   ``breakdown_distance``, ``breakdown_visibility``, ``breakdown_superclass``: the evaluation
@@ -26,6 +34,10 @@ it yet):
 * ``calibration_params``: one row per calibration artifact x parameter x class;
 * ``taxonomy``: the classes of every taxonomy (``taxonomy``, ``class_name``, ``superclass``,
   ``group_name``, ``range_m``, ``class_order``).
+
+Scope: ``connect(store, scope=Scope(datasets, keys))`` shows only the datasets and the detection
+entries and evaluations named (the benchmark checks the artifacts of its own run); the views are
+the same, over fewer files.
 
 Values never enter SQL text: queries take ``$name`` parameters. The only text interpolated into
 the view definitions is the list of file paths found in the store, each quoted as a SQL string
@@ -82,9 +94,14 @@ EVAL_TABLES = {
 }
 VIEWS = (
     "samples", "sensors", "annotations", "detection_entries", "detections", "detections_2d",
-    "fused", "evaluations", *EVAL_TABLES, "runs", "run_stages", "run_methods", "metrics",
-    "calibration_params", "taxonomy",
+    "fused", "fusion_provenance", "evaluations", *EVAL_TABLES, "runs", "run_stages",
+    "run_methods", "metrics", "calibration_params", "taxonomy",
 )
+#: The score domains an entry may declare, and the one of a manifest that declares none (those
+#: of :mod:`lt3d.detections.cache`, not imported here to keep ``lt3d sql`` light; a test checks
+#: they agree).
+SCORE_DOMAINS = ("[0, 1]", "[0, inf)", "real")
+DEFAULT_SCORE_DOMAIN = "[0, 1]"
 _VIEW_DATASET_TABLES = tuple(t for t in DATASET_TABLES if t in ("samples", "sensors",
                                                                  "annotations"))
 #: DuckDB settings :func:`connect` applies once the views exist (``allowed_paths`` first, then
@@ -120,6 +137,8 @@ _ENTRY_SCHEMA = pa.schema([
     ("split", pa.string()),
     ("num_rows", pa.int64()),
     ("created_at", pa.string()),
+    ("score_domain", pa.string()),
+    ("import_format", pa.string()),
 ])
 _EVALUATION_SCHEMA = pa.schema([
     ("evaluation_key", pa.string()),
@@ -158,11 +177,26 @@ class QueryError(LT3DError):
 
 
 @dataclass(frozen=True)
+class Scope:
+    """What a connection shows (:func:`connect`): the datasets and artifacts named, only.
+
+    Attributes:
+        datasets: dataset names (``samples``, ``sensors``, ``annotations``).
+        keys: artifact keys: detection cache entries (``detection_entries``, ``detections``,
+            ``detections_2d``, ``fused``, ``fusion_provenance``) and evaluations (the
+            ``evaluations``, ``eval_*`` and ``breakdown_*`` views); other keys are ignored.
+    """
+
+    datasets: frozenset[str] = frozenset()
+    keys: frozenset[str] = frozenset()
+
+
+@dataclass(frozen=True)
 class CheckResult:
     """The outcome of one ``sql/checks/*.sql`` query.
 
     Attributes:
-        name: the check's file stem, e.g. ``scores_in_unit_interval``.
+        name: the check's file stem, e.g. ``scores_in_domain``.
         path: the SQL file.
         rows: the offending rows (empty means the check passed).
     """
@@ -255,17 +289,22 @@ def _intact(folder: Path) -> bool:
     return not problems
 
 
-def _visible(folder: Path) -> list[Path]:
-    """Sub-folders of ``folder`` that are committed and intact (no dot prefix, no ``.partial``)."""
+def _visible(folder: Path, scope: Scope | None = None) -> list[Path]:
+    """Sub-folders of ``folder`` that are committed and intact, in ``scope`` if given.
+
+    Committed: no dot prefix, no ``.partial`` suffix.
+    """
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")
-                  and not p.name.endswith(".partial") and _intact(p))
+                  and not p.name.endswith(".partial")
+                  and (scope is None or p.name in scope.keys) and _intact(p))
 
 
-def _detection_entries(store: Store) -> list[tuple[Path, dict[str, Any]]]:
+def _detection_entries(store: Store, scope: Scope | None = None
+                       ) -> list[tuple[Path, dict[str, Any]]]:
     out = []
-    for folder in _visible(store.root / "detections"):
+    for folder in _visible(store.root / "detections", scope):
         man = _read_json(folder / "_manifest.json")
         if man is None:
             continue
@@ -278,6 +317,8 @@ def _detection_entries(store: Store) -> list[tuple[Path, dict[str, Any]]]:
         kind = det.get("kind")
         table = man.get("table") or ("detections_2d" if kind == "2d" else "detections_3d")
         rows = man.get("rows")
+        domain = man.get("score_domain")
+        sides = man.get("side_tables")
         out.append((folder, {
             "detector_key": folder.name,
             "table_name": str(table),
@@ -290,24 +331,41 @@ def _detection_entries(store: Store) -> list[tuple[Path, dict[str, Any]]]:
             "split": _opt_str(man.get("split") or (man.get("inputs") or {}).get("split")),
             "num_rows": rows if isinstance(rows, int) and not isinstance(rows, bool) else None,
             "created_at": _opt_str(man.get("created_at")),
+            "score_domain": domain if domain in SCORE_DOMAINS else DEFAULT_SCORE_DOMAIN,
+            "import_format": _opt_str(config.get("format")) if "source_sha256" in config
+            else None,
+            "_provenance": isinstance(sides, dict) and "provenance" in sides,
         }))
     return out
 
 
 def _register_detections(con: duckdb.DuckDBPyConnection, store: Store,
-                         reads: set[str]) -> None:
-    entries = _detection_entries(store)
+                         reads: set[str], scope: Scope | None = None) -> None:
+    from lt3d.fusion.provenance import PROVENANCE
+
+    entries = _detection_entries(store, scope)
     _load_table(con, "detection_entries", pa.Table.from_pylist(
-        [e for _, e in entries], schema=_ENTRY_SCHEMA))
+        [{k: v for k, v in e.items() if not k.startswith("_")} for _, e in entries],
+        schema=_ENTRY_SCHEMA))
     keep = ("detector_key", "detector", "dataset", "split")
     extra = pa.schema([_ENTRY_SCHEMA.field(k) for k in keep])
     for view, table in (("detections", "detections_3d"), ("detections_2d", "detections_2d")):
         files = [
             (part, {k: e[k] for k in keep})
             for folder, e in entries if e["table_name"] == table
-            for part in sorted(folder.glob("scene=*/*.parquet"))
+            for part in sorted(folder.glob("scene=*/part.parquet"))
         ]
         _files_view(con, view, files, extra, schema_of(table), reads)
+    prov_keep = ("detector_key", "method", "dataset", "split")
+    prov_extra = pa.schema([*(_ENTRY_SCHEMA.field(k) for k in prov_keep),
+                            pa.field("scene_token", pa.string())])
+    prov_files = [
+        (path, {**{k: e[k] for k in prov_keep},
+                "scene_token": path.parent.name.removeprefix("scene=")})
+        for folder, e in entries if e["_provenance"]
+        for path in sorted(folder.glob("scene=*/provenance.parquet"))
+    ]
+    _files_view(con, "fusion_provenance", prov_files, prov_extra, PROVENANCE, reads)
     cols = ", ".join(f"d.{_ident(f.name)}" for f in schema_of("detections_3d"))
     keys = ", ".join(f"d.{_ident(k)}" for k in keep)
     con.execute(
@@ -318,8 +376,9 @@ def _register_detections(con: duckdb.DuckDBPyConnection, store: Store,
 
 
 def _register_datasets(con: duckdb.DuckDBPyConnection, store: Store,
-                       reads: set[str]) -> None:
-    names = [n for n in store.list_datasets() if _intact(store.datasets_dir / n)]
+                       reads: set[str], scope: Scope | None = None) -> None:
+    names = [n for n in store.list_datasets() if (scope is None or n in scope.datasets)
+             and _intact(store.datasets_dir / n)]
     extra = pa.schema([("dataset", pa.string())])
     for table in _VIEW_DATASET_TABLES:
         files = [
@@ -334,10 +393,10 @@ def _float(v: Any) -> float | None:
 
 
 def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store,
-                          reads: set[str]) -> None:
+                          reads: set[str], scope: Scope | None = None) -> None:
     rows = []
     folders = []
-    for folder in _visible(store.root / "evaluations"):
+    for folder in _visible(store.root / "evaluations", scope):
         summary = _read_json(folder / "metrics_summary.json")
         if summary is None:
             continue
@@ -445,12 +504,14 @@ def _register_registry(con: duckdb.DuckDBPyConnection, store: Store, retries: in
 
 
 def connect(store: Store | str | Path | None = None, *,
-            threads: int | None = None) -> duckdb.DuckDBPyConnection:
+            threads: int | None = None, scope: Scope | None = None
+            ) -> duckdb.DuckDBPyConnection:
     """An in-memory DuckDB connection with every view of the store registered (module doc).
 
     Args:
         store: the store (or its root; default ``$LT3D_STORE``, else ``./data``).
         threads: DuckDB worker threads (default: DuckDB's, one per core).
+        scope: show only these datasets, detection entries and evaluations (default: all).
 
     Returns:
         The connection, locked down (:func:`lock_down`): it reads the views' files and nothing
@@ -463,9 +524,9 @@ def connect(store: Store | str | Path | None = None, *,
     try:
         if threads is not None:
             con.execute(f"set threads = {int(threads)}")
-        _register_datasets(con, st, reads)
-        _register_detections(con, st, reads)
-        _register_evaluations(con, st, reads)
+        _register_datasets(con, st, reads, scope)
+        _register_detections(con, st, reads, scope)
+        _register_evaluations(con, st, reads, scope)
         _register_registry(con, st)
         _load_table(con, "calibration_params",
                     pa.Table.from_pylist(_calibration_rows(st), schema=_CALIBRATION_SCHEMA))
@@ -698,17 +759,19 @@ def check_files(folder: Path | None = None) -> list[Path]:
 
 
 def run_checks(store: Store | str | Path | None = None,
-               folder: Path | None = None) -> list[CheckResult]:
+               folder: Path | None = None, *, scope: Scope | None = None) -> list[CheckResult]:
     """Run every check query on one connection; each result lists its offending rows.
 
     Args:
         store: the store (or its root).
         folder: the folder of check queries (default ``sql/checks``).
+        scope: check only these datasets and artifacts (:class:`Scope`; a benchmark run checks
+            its own); default the whole store.
 
     Raises:
         QueryError: a check query does not run.
     """
-    con = connect(store)
+    con = connect(store, scope=scope)
     try:
         return [
             CheckResult(p.stem, p, query(con, read_query(p)))

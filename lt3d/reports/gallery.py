@@ -20,6 +20,13 @@ with the 2D detections of that image; LiDAR and 2D boxes under :data:`MIN_SCORE`
 A fused box is its LiDAR box, so the fused boxes drawn are the ones fusion changed in the
 sample: the example's and the method's other events there, labelled with what changed. The BEV is a
 top-down view of the ego frame at the sample's LIDAR_TOP key frame (x forward, y left).
+
+Labels. In both views the labels are placed without overlapping one another
+(:func:`lt3d.reports.plots.place_labels`), in priority order: the example, the other changes,
+GT, 2D detections; a label with no free position becomes a numbered marker whose text is listed
+in a key outside the image. Legends are outside the image (a strip under the camera image, on the
+right of the BEV axes). Each :class:`Example` carries the placements
+(:class:`~lt3d.reports.plots.FigureLayout`).
 """
 
 from __future__ import annotations
@@ -114,6 +121,8 @@ class Example:
         camera_png: the camera image with boxes, or None (the box is in no camera image).
         bev_png: the BEV plot.
         channel: the camera channel shown.
+        camera_layout: where the camera image's labels and legend are (None without image).
+        bev_layout: where the BEV's axes, legend and labels are.
     """
 
     event: Event
@@ -121,6 +130,8 @@ class Example:
     camera_png: bytes | None
     bev_png: bytes
     channel: str | None
+    camera_layout: plots.FigureLayout | None = None
+    bev_layout: plots.FigureLayout | None = None
 
 
 def find_events(method: str, lidar: pa.Table, fused: pa.Table) -> list[Event]:
@@ -202,19 +213,46 @@ def _pick_camera(box: Boxes3D, cams: pa.Table) -> int | None:
     return best
 
 
-def _label(img: cv2.typing.MatLike, text: str, x: int, y: int, colour: tuple[int, int, int],
-           scale: float = 0.4) -> None:
-    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-    y = max(y, th + 2)
-    x = min(max(x, 0), img.shape[1] - tw - 2)
-    cv2.rectangle(img, (x, y - th - 3), (x + tw + 2, y + base - 1), colour, cv2.FILLED)
-    cv2.putText(img, text, (x + 1, y - 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1,
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_FONT_SCALE = 0.4
+
+
+@dataclass(frozen=True)
+class _LabelRequest:
+    """A label to place: its text, colour (BGR) and the box it names (image pixels)."""
+
+    text: str
+    colour: tuple[int, int, int]
+    anchor: plots.Rect
+
+
+def _text_size(text: str) -> tuple[int, int, int]:
+    """Width, height (to the baseline) and descent of ``text`` in the labels' font."""
+    (tw, th), base = cv2.getTextSize(text, _FONT, _FONT_SCALE, 1)
+    return int(tw), int(th), int(base)
+
+
+def _label_size(text: str) -> tuple[float, float]:
+    tw, th, base = _text_size(text)
+    return float(tw + 4), float(th + base + 4)
+
+
+def _draw_label(img: cv2.typing.MatLike, rect: plots.Rect, text: str,
+                colour: tuple[int, int, int]) -> None:
+    """A filled label rectangle ``[x0, x1) x [y0, y1)`` with white text."""
+    x0, y0, x1, y1 = (int(v) for v in rect)
+    _, th, _ = _text_size(text)
+    cv2.rectangle(img, (x0, y0), (x1 - 1, y1 - 1), colour, cv2.FILLED)
+    cv2.putText(img, text, (x0 + 2, y0 + 2 + th), _FONT, _FONT_SCALE, (255, 255, 255), 1,
                 cv2.LINE_AA)
 
 
-def _draw_rects(img: cv2.typing.MatLike, xyxy: NDArrayF64, scale: float, colour: str,
-                labels: Sequence[str] | None, thickness: int = 1, below: bool = False) -> None:
+def _box_requests(img: cv2.typing.MatLike, xyxy: NDArrayF64, scale: float, colour: str,
+                  labels: Sequence[str] | None, thickness: int = 1) -> list[_LabelRequest]:
+    """Draw the boxes; return their labels to place (boxes wholly outside the image: none)."""
     bgr = _bgr(colour)
+    h, w = img.shape[:2]
+    out: list[_LabelRequest] = []
     for i, (x1, y1, x2, y2) in enumerate(xyxy):
         if not np.isfinite(x1):
             continue
@@ -222,24 +260,70 @@ def _draw_rects(img: cv2.typing.MatLike, xyxy: NDArrayF64, scale: float, colour:
         p2 = (round(x2 * scale), round(y2 * scale))
         cv2.rectangle(img, p1, p2, bgr, thickness, cv2.LINE_AA)
         if labels is not None and labels[i]:
-            _label(img, labels[i], p1[0], p2[1] + 12 if below else p1[1] - 1, bgr)
+            anchor = (float(max(p1[0], 0)), float(max(p1[1], 0)), float(min(p2[0] + 1, w)),
+                      float(min(p2[1] + 1, h)))
+            if anchor[0] < anchor[2] and anchor[1] < anchor[3]:
+                out.append(_LabelRequest(labels[i], bgr, anchor))
+    return out
 
 
-def _legend(img: cv2.typing.MatLike, items: Sequence[tuple[str, str]]) -> cv2.typing.MatLike:
-    strip = np.full((24, img.shape[1], 3), 255, dtype=np.uint8)
+def _place_and_draw(img: cv2.typing.MatLike, requests: Sequence[_LabelRequest]
+                    ) -> tuple[list[plots.PlacedLabel], list[tuple[str, tuple[int, int, int]]]]:
+    """Place the labels in order (module docstring) and draw them.
+
+    Returns the placements and the key lines of the numbered markers.
+    """
+    h, w = img.shape[:2]
+    bounds = (0.0, 0.0, float(w), float(h))
+    placed: list[plots.PlacedLabel] = []
+    keyed: list[tuple[str, tuple[int, int, int]]] = []
+    for req in requests:
+        taken = [p.rect for p in placed]
+        rect = plots.place_labels([_label_size(req.text)], [req.anchor], bounds, taken)[0]
+        if rect is not None:
+            _draw_label(img, rect, req.text, req.colour)
+            placed.append(plots.PlacedLabel(req.text, rect))
+            continue
+        number = str(len(keyed) + 1)
+        rect = plots.place_labels([_label_size(number)], [req.anchor], bounds, taken)[0]
+        if rect is None:
+            keyed.append((f"{number}: {req.text} (no room to mark it)", req.colour))
+            continue
+        _draw_label(img, rect, number, req.colour)
+        placed.append(plots.PlacedLabel(number, rect, "marker"))
+        keyed.append((f"{number}: {req.text}", req.colour))
+    return placed, keyed
+
+
+def _strip(width: int, items: Sequence[tuple[str, tuple[int, int, int]]], *, swatch: bool
+           ) -> cv2.typing.MatLike:
+    """White rows under an image: legend items (a coloured swatch and the text), wrapped."""
+    rows: list[list[tuple[str, tuple[int, int, int], int]]] = [[]]
     x = 6
     for text, colour in items:
-        cv2.rectangle(strip, (x, 7), (x + 16, 17), _bgr(colour), 2)
-        cv2.putText(strip, text, (x + 21, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-        x += 30 + cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]
-    return np.vstack([img, strip])
+        tw = _text_size(text)[0]
+        step = (21 if swatch else 0) + tw + 14
+        if rows[-1] and x + step > width:
+            rows.append([])
+            x = 6
+        rows[-1].append((text, colour, x))
+        x += step
+    strip = np.full((20 * len(rows) + 4, width, 3), 255, dtype=np.uint8)
+    for r, row in enumerate(rows):
+        base = 20 * r + 16
+        for text, colour, x0 in row:
+            if swatch:
+                cv2.rectangle(strip, (x0, base - 10), (x0 + 16, base), colour, 2)
+            cv2.putText(strip, text, (x0 + (21 if swatch else 0), base), _FONT, _FONT_SCALE,
+                        colour if not swatch else (0, 0, 0), 1, cv2.LINE_AA)
+    return strip
 
 
 def _camera_png(event: Event, others: Sequence[Event], cam_row: dict[str, object],
                 dataroot: Path, gt: pa.Table, gt_cls: list[str], lidar: pa.Table,
-                camera_2d: pa.Table | None) -> tuple[bytes | None, str]:
-    """The image with the boxes drawn, or None and why.
+                camera_2d: pa.Table | None
+                ) -> tuple[bytes | None, str, plots.FigureLayout | None]:
+    """The image with the boxes drawn and where its labels are, or None and why.
 
     ``lidar`` holds the sample's LiDAR rows; the events' ``lidar_row`` index it. Fused boxes
     are the LiDAR boxes, so only those that fusion changed (``others``, and the example) are
@@ -248,39 +332,57 @@ def _camera_png(event: Event, others: Sequence[Event], cam_row: dict[str, object
     path = dataroot / str(cam_row["file_path"])
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
-        return None, f"image {path} could not be read"
+        return None, f"image {path} could not be read", None
     cam = PinholeCamera.from_sensor_row(cam_row)
     scale = IMAGE_WIDTH_PX / cam.width_px
     img = cv2.resize(img, (IMAGE_WIDTH_PX, round(cam.height_px * scale)),
                      interpolation=cv2.INTER_AREA)
     colours = plots.BOX_COLOURS
+    two_d: list[_LabelRequest] = []
     if camera_2d is not None:
         dets = _rows(camera_2d, "sample_data_token", str(cam_row["sample_data_token"]))
         dets = dets.filter(pc.field("score") >= MIN_SCORE)
         xyxy = np.column_stack([dets.column(c).to_numpy() for c in
                                 ("x1_px", "y1_px", "x2_px", "y2_px")]).reshape(-1, 4)
-        _draw_rects(img, xyxy, scale, colours["camera_2d"],
-                    [f"2D {c}" for c in dets.column("class_name").to_pylist()], below=True)
-    _draw_rects(img, cam.project_boxes(_boxes(gt), hull=True).xyxy, scale, colours["gt"],
-                [f"GT {c}" for c in gt_cls], thickness=3)
+        two_d = _box_requests(img, xyxy, scale, colours["camera_2d"],
+                              [f"2D {c}" for c in dets.column("class_name").to_pylist()])
+    gt_labels = _box_requests(img, cam.project_boxes(_boxes(gt), hull=True).xyxy, scale,
+                              colours["gt"], [f"GT {c}" for c in gt_cls], thickness=3)
     kept = lidar.filter(pc.field("score") >= MIN_SCORE)
-    _draw_rects(img, cam.project_boxes(_boxes(kept), hull=True).xyxy, scale, colours["lidar"],
-                None)
+    _box_requests(img, cam.project_boxes(_boxes(kept), hull=True).xyxy, scale, colours["lidar"],
+                  None)
+    changed: list[list[_LabelRequest]] = []
     for evs, colour, thick, labels in ((others, colours["fused"], 2, [e.short() for e in others]),
                                        ([event], colours["event"], 3, [event.describe()])):
         rows = pa.array([e.lidar_row for e in evs], pa.int64())
-        _draw_rects(img, cam.project_boxes(_boxes(lidar.take(rows)), hull=True).xyxy, scale,
-                    colour, labels, thickness=thick)
+        changed.append(_box_requests(img, cam.project_boxes(_boxes(lidar.take(rows)), hull=True
+                                                            ).xyxy, scale, colour, labels,
+                                     thickness=thick))
+    # Labels last (over every box), placed in priority order.
+    placed, keyed = _place_and_draw(img, [*changed[1], *changed[0], *gt_labels, *two_d])
     items = [("GT", colours["gt"]), (f"LiDAR >= {MIN_SCORE}", colours["lidar"])]
     if camera_2d is not None:
         items.append((f"2D >= {MIN_SCORE}", colours["camera_2d"]))
     items += [(f"other changes by {event.method}", colours["fused"]),
               ("this example", colours["event"])]
-    img = _legend(img, items)
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    h, w = img.shape[:2]
+    legend = _strip(w, [(t, _bgr(c)) for t, c in items], swatch=True)
+    parts = [img, legend]
+    key: plots.Rect | None = None
+    if keyed:
+        key_strip = _strip(w, keyed, swatch=False)
+        top = float(h + legend.shape[0])
+        key = (0.0, top, float(w), top + key_strip.shape[0])
+        parts.append(key_strip)
+    out = np.vstack(parts)
+    layout = plots.FigureLayout((int(out.shape[1]), int(out.shape[0])),
+                                (0.0, 0.0, float(w), float(h)),
+                                (0.0, float(h), float(w), float(h + legend.shape[0])),
+                                tuple(placed), key)
+    ok, buf = cv2.imencode(".png", out, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:
-        return None, "the image could not be encoded"
-    return buf.tobytes(), ""
+        return None, "the image could not be encoded", None
+    return buf.tobytes(), "", layout
 
 
 def _footprints(boxes: Boxes3D, ego_SE3_global: SE3) -> NDArrayF64:
@@ -291,20 +393,27 @@ def _footprints(boxes: Boxes3D, ego_SE3_global: SE3) -> NDArrayF64:
 
 
 def _bev_png(event: Event, others: Sequence[Event], sample: dict[str, object], gt: pa.Table,
-             gt_cls: list[str], lidar: pa.Table) -> bytes:
+             gt_cls: list[str], lidar: pa.Table) -> tuple[bytes, plots.FigureLayout]:
     ego_SE3_global = SE3.from_columns(sample, "ego").inverse()
     event_xy = _footprints(_boxes(lidar.slice(event.lidar_row, 1)), ego_SE3_global)[0]
     centre = event_xy.mean(axis=0)
-    items: list[plots.BevBox] = []
+    # Drawn in this order; labelled (placed) in list order: the example first, then the GT
+    # within 10 m of it, nearest first.
+    gt_near: list[tuple[float, plots.BevBox]] = []
+    gt_far: list[plots.BevBox] = []
     for xy, c in zip(_footprints(_boxes(gt), ego_SE3_global), gt_cls, strict=True):
-        near = float(np.hypot(*(xy.mean(axis=0) - centre))) < 10.0
-        items.append((xy, "gt", f"GT {c}" if near else ""))
+        d = float(np.hypot(*(xy.mean(axis=0) - centre)))
+        if d < 10.0:
+            gt_near.append((d, (xy, "gt", f"GT {c}")))
+        else:
+            gt_far.append((xy, "gt", ""))
     kept = lidar.filter(pc.field("score") >= MIN_SCORE)
-    items += [(xy, "lidar", "") for xy in _footprints(_boxes(kept), ego_SE3_global)]
     rows = pa.array([e.lidar_row for e in others], pa.int64())
+    items: list[plots.BevBox] = [(event_xy, "event", event.describe())]
+    items += [b for _, b in sorted(gt_near, key=lambda t: t[0])] + gt_far
+    items += [(xy, "lidar", "") for xy in _footprints(_boxes(kept), ego_SE3_global)]
     items += [(xy, "fused", "")
               for xy in _footprints(_boxes(lidar.take(rows)), ego_SE3_global)]
-    items.append((event_xy, "event", event.describe()))
     half = float(np.clip(np.abs(centre).max() + 10.0, 20.0, 60.0))
     return plots.bev(items, f"{event.kind}: {event.describe()}", half_range_m=half,
                      focus_xy=(float(centre[0]), float(centre[1])))
@@ -368,17 +477,20 @@ def build_gallery(
         note = ""
         png: bytes | None = None
         channel: str | None = None
+        cam_layout: plots.FigureLayout | None = None
         if pick is None:
             note = "the box is in no camera image"
         else:
             row = cams.slice(pick, 1).to_pylist()[0]
             channel = str(row["channel"])
-            png, note = _camera_png(ev, others, row, dataroot, gt, gt_cls, lid, m.camera_2d)
-        bev_png = _bev_png(ev, others, sample, gt, gt_cls, lid)
+            png, note, cam_layout = _camera_png(ev, others, row, dataroot, gt, gt_cls, lid,
+                                                m.camera_2d)
+        bev_png, bev_layout = _bev_png(ev, others, sample, gt, gt_cls, lid)
         parts = [f"{event.kind} by {event.method}: {ev.describe()}",
                  _nearest_gt(box.center_m[0], gt, gt_cls),
                  f"sample {tok}" + (f", {channel}" if channel else "")]
         if note:
             parts.append(note)
-        out.append(Example(ev, "; ".join(parts) + ".", png, bev_png, channel))
+        out.append(Example(ev, "; ".join(parts) + ".", png, bev_png, channel, cam_layout,
+                           bev_layout))
     return out

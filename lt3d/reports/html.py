@@ -1,17 +1,34 @@
 """``lt3d report RUN``: one recorded run as a self-contained HTML page and its Markdown twin.
 
-Written to ``<store>/reports/<run_id>/`` (or ``out_dir``): ``report.html`` (CSS inline, every
-figure a base64 PNG data URI, no external reference), ``report.md`` (the same sections, the
-figures as files in ``figures/``). The folder is built in a temporary folder beside it and
-renamed into place, so a report is visible complete or not at all. The same store gives the same
-bytes: figures are rendered without metadata at fixed sizes, and the only times shown are the
-run's recorded start and end.
+A page is ``report.html`` (CSS inline, every figure a base64 PNG data URI, no external
+reference) and ``report.md`` (the same sections, the figures as files in ``figures/``), built in
+a temporary folder beside its folder and renamed into place, so it is visible complete or not at
+all. The same store gives the same bytes: figures are rendered without metadata at fixed sizes,
+and the only times shown are the run's recorded start and end.
+
+**One page per run, the figures shared.** Almost everything a report shows depends only on the
+run's evaluations (and its ablation): the tables, the figures, the gallery. Only the run's facts
+(its id, status, start and end, code version, error) and its stage table belong to the run. So
+the benchmark's ``report`` stage (keyed by the evaluations, cached like every stage) renders
+the shared part once into ``<store>/reports/<key>/``: ``report.json`` (the document, with a
+placeholder where the run's facts and stages go), ``figures/`` and a page of that shared part
+that names no run (:func:`write_shared_report`). When the run ends, after its status and end
+time are recorded, :meth:`lt3d.pipeline.benchmark.BenchmarkRun.finish` renders the run's own
+page into ``<store>/runs/<run_id>/`` from the shared document and the run's registry row
+(:func:`write_run_report`: no figure is drawn again) and records it as the run's
+``report_path``. A cached re-run therefore gets its own page, with its own status, times and
+stages, and no page claims to describe a run it does not. ``lt3d report RUN`` renders the whole
+page of one run directly (:func:`write_report`; default ``<store>/runs/<run_id>/``); for a
+finished run it has the bytes of the run's own page.
 
 Sections (``<section id=...>``), and where their data comes from:
 
-1. ``method-table``: the run's header (``runs`` row, ``run_stages``) and, per method of the
-   ``lt3d`` preset, All / Many / Medium / Few mAP at LCA 0, mAP_H at LCA 1 and 2 (All) and NDS
-   (``run_metrics``: ``group_map`` and ``nds``).
+1. ``method-table``: the run's header (``runs`` row, ``run_stages``) and, per method, All / Many
+   / Medium / Few mAP at LCA 0, mAP_H at LCA 1 and 2 (All) and NDS of the ``lt3d`` preset, and
+   mAP and NDS of every other preset the run evaluated (the official ``nuscenes`` one)
+   (``run_metrics``: ``group_map``, ``map`` and ``nds``); a group with no GT in the evaluated
+   split is ``n/a`` (its mean is 0 by the devkit's convention, which says nothing). The column
+   ``detections`` says whether the method's detections come from a simulated detector.
 2. ``class-histogram``: GT boxes per class in the evaluated split (``eval_gt.parquet`` of the
    first method's evaluation; else the dataset's annotations of the split), log scale.
 3. ``ap-per-class``: per-class AP (``ap_mean`` at LCA 0) of every method, with the GT count.
@@ -19,13 +36,23 @@ Sections (``<section id=...>``), and where their data comes from:
    frequent Many class and the two most frequent Few classes with GT.
 5. ``confusion``: row-normalised confusion within each superclass
    (``breakdown_confusion.parquet``) of the fused method and of LiDAR only.
-6. ``distance-visibility``: mAP per ego-distance bin (``breakdown_distance.parquet``; the mean
-   over the classes with GT in the bin) and recall per visibility level
+6. ``distance-visibility``: mAP per ego-distance bin (``breakdown_distance.parquet``: 10 m bins
+   over each class's evaluation range, and the full range; the mean over the classes with GT
+   in the bin), the fused method's AP per class and bin, and recall per visibility level
    (``breakdown_visibility.parquet``, all classes).
-7. ``ablation``: the rows of ``lt3d ablate --out <store>/ablation/<run_id>.json`` when that file
-   exists; otherwise the section says so and shows the run's own methods in ablation order.
+7. ``ablation``: the rows of the run's ``ablate`` stage, else of ``lt3d ablate --out
+   <store>/ablation/<run_id>.json`` when that file exists (read when the section is built: by
+   the report stage, or by ``lt3d report RUN``); otherwise the section says so and shows the
+   run's own methods in ablation order.
 8. ``gallery``: samples where fusion relabelled, removed or suppressed a LiDAR box
-   (:mod:`lt3d.reports.gallery`).
+   (:mod:`lt3d.reports.gallery`); each figure carries where its labels and legend are
+   (``data-layout``).
+
+The fused method (confusion, per-class distance table) comes from the run's config: its first
+calibrated fusion method, else its last fusion method (``fusion.methods``) that is not the LiDAR
+detections as they are. A SIMULATED banner heads the page whenever a detector entry behind any
+method (a fused entry's inputs included) or of the run is simulated (its cache manifest's
+``notes.simulated`` or ``inputs.detector.config.simulated``).
 """
 
 from __future__ import annotations
@@ -66,8 +93,23 @@ SECTIONS = (
     ("gallery", "Gallery: where fusion changed a LiDAR box"),
 )
 METHOD_COLUMNS = ("All", "Many", "Medium", "Few", "mAP_H LCA1", "mAP_H LCA2", "NDS")
+#: Columns of each preset besides the ``lt3d`` one: ``<preset> mAP``, ``<preset> NDS``.
+OTHER_PRESET_COLUMNS = ("mAP", "NDS")
+PRESET_LABELS = {"nuscenes": "nuScenes", "lt3d": "LT3D"}
 NO_ABLATION = "No ablation recorded for this run"
+SIMULATED = "SIMULATED"
+NO_GT = "no GT"
 PR_THRESHOLD_M = 2.0
+#: The document file of a shared report folder.
+DOCUMENT = "report.json"
+DOCUMENT_VERSION = 1
+#: Where the benchmark puts each run's own page: ``<store>/runs/<run_id>/``.
+RUN_PAGES = "runs"
+
+
+def preset_label(preset: str) -> str:
+    """How a preset is named in column headers (``nuScenes``)."""
+    return PRESET_LABELS.get(preset, preset)
 
 
 # -- the document model --------------------------------------------------------------------------
@@ -97,15 +139,32 @@ class Table:
 
 @dataclass(frozen=True)
 class Image:
-    """A PNG figure; ``name`` is its file name (without ``.png``) in ``figures/``."""
+    """A PNG figure; ``name`` is its file name (without ``.png``) in ``figures/``.
+
+    ``layout``: where its plot, legend and labels are (:meth:`plots.FigureLayout.as_dict`), put
+    on the HTML ``<figure>`` as ``data-layout``.
+    """
 
     name: str
     png: bytes
     alt: str
     caption: str = ""
+    layout: Mapping[str, Any] | None = None
 
 
-Block = Text | Facts | Table | Image
+@dataclass(frozen=True)
+class RunPart:
+    """Where a run's own blocks go: ``facts`` (its header) or ``stages`` (its stage table).
+
+    ``context``: what the header takes from the evaluations when the run row lacks it (dataset,
+    fingerprint, split, presets).
+    """
+
+    part: str
+    context: tuple[tuple[str, str], ...] = ()
+
+
+Block = Text | Facts | Table | Image | RunPart
 
 
 @dataclass
@@ -115,6 +174,14 @@ class Section:
     id: str
     title: str
     blocks: list[Block] = field(default_factory=list)
+
+
+@dataclass
+class Document:
+    """A report: its banner (paragraphs, empty for none) and sections."""
+
+    banner: tuple[str, ...]
+    sections: list[Section]
 
 
 @dataclass(frozen=True)
@@ -177,12 +244,78 @@ class _Metrics:
             lca: int | None = None, dist: float | None = None) -> float:
         return self.values.get((method, metric, cls, group, lca, dist), float("nan"))
 
-    def method_row(self, method: str) -> tuple[float, ...]:
-        """All, Many, Medium, Few (LCA 0), All at LCA 1 and 2, NDS."""
-        return (*(self.get(method, "group_map", group=g, lca=0) for g in ("All", *GROUPS)),
+    def method_row(self, method: str, empty: frozenset[str] = frozenset()) -> tuple[float, ...]:
+        """All, Many, Medium, Few (LCA 0), All at LCA 1 and 2, NDS.
+
+        The groups in ``empty`` (no GT) are NaN (undefined).
+        """
+        groups = tuple(float("nan") if g in empty else self.get(method, "group_map", group=g,
+                                                                  lca=0) for g in GROUPS)
+        return (self.get(method, "group_map", group="All", lca=0), *groups,
                 self.get(method, "group_map", group="All", lca=1),
                 self.get(method, "group_map", group="All", lca=2),
                 self.get(method, "nds"))
+
+    def official_row(self, method: str) -> tuple[float, float]:
+        """The preset's mean AP and NDS."""
+        return self.get(method, "map", lca=0), self.get(method, "nds")
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Whether a detection entry comes from simulated detectors.
+
+    Attributes:
+        status: ``SIMULATED`` (some detector behind it is), ``not simulated`` (none is, every
+            entry found) or ``unknown`` (an entry behind it is not in the cache).
+        simulated: the names of the simulated detectors behind it.
+        missing: the keys not found.
+    """
+
+    status: str
+    simulated: tuple[str, ...] = ()
+    missing: tuple[str, ...] = ()
+
+
+def provenance(store: Store, keys: Sequence[str]) -> Provenance:
+    """Whether the detection entries ``keys``, or any entry they were made from, are simulated.
+
+    An entry is simulated when its manifest says so (``notes.simulated`` or
+    ``inputs.detector.config.simulated``); a fused entry's inputs are the entries its config or
+    notes name (``lidar``, ``camera``), followed recursively.
+    """
+    from lt3d.detections.cache import DetectionCache
+
+    cache = DetectionCache(store)
+    todo = list(keys)
+    seen: set[str] = set()
+    sims: set[str] = set()
+    missing: set[str] = set()
+    while todo:
+        key = todo.pop()
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            if not cache.has(key):
+                missing.add(key)
+                continue
+            manifest = cache.get(key, check=False).manifest
+        except (LT3DError, OSError, ValueError):
+            missing.add(key)
+            continue
+        notes = manifest.get("notes") or {}
+        detector = (manifest.get("inputs") or {}).get("detector") or {}
+        config = detector.get("config") or {}
+        if notes.get("simulated") or config.get("simulated"):
+            sims.add(str(detector.get("name") or key))
+        for role in ("lidar", "camera", "camera_2d", "camera_3d"):
+            for src in (config, notes):
+                ref = src.get(role) if isinstance(src, Mapping) else None
+                if isinstance(ref, str) and ref:
+                    todo.append(ref)
+    status = SIMULATED if sims else "unknown" if missing else "not simulated"
+    return Provenance(status, tuple(sorted(sims)), tuple(sorted(missing)))
 
 
 @dataclass
@@ -197,6 +330,8 @@ class _Run:
     groups: dict[str, str]
     counts: dict[str, int]
     count_source: str
+    others: dict[str, _Metrics] = field(default_factory=dict)
+    summaries: dict[str, Mapping[str, Any]] = field(default_factory=dict)
 
     @property
     def run_id(self) -> str:
@@ -208,34 +343,87 @@ class _Run:
         return next((m.summary for m in self.methods if m.summary is not None), None) or {}
 
     @property
+    def config(self) -> Mapping[str, Any]:
+        """The run's config (empty when it is not a benchmark config)."""
+        try:
+            doc = json.loads(self.run.get("config_json") or "{}")
+        except ValueError:
+            return {}
+        return doc if isinstance(doc, dict) else {}
+
+    @property
     def dataset(self) -> str | None:
         """The run's dataset: recorded at the run's end, else the evaluations' dataset."""
         got = self.run.get("dataset") or self.summary.get("dataset", {}).get("name")
         return str(got) if got else None
 
     @property
+    def evaluate_split(self) -> str | None:
+        got = self.run.get("evaluate_split") or self.summary.get("dataset", {}).get("split")
+        return str(got) if got else None
+
+    @property
     def detector_keys(self) -> dict[str, str]:
-        """Role -> cache key: recorded at the run's end, else from its ``detect`` stages."""
+        """Role -> cache key of the evaluated split's detections.
+
+        From the run's record (``{role: key}``, or the benchmark's ``{slot: key}`` with slots
+        ``detect:<role>:<split>``), else from its ``detect`` stages.
+        """
         raw = self.run.get("detector_keys")
-        if raw:
-            return dict(json.loads(raw))
-        return {s["slot"].split(":")[1]: s["key"] for s in self.run["stages"]
-                if s["stage"] == "detect" and s["key"] and s["slot"].count(":") >= 1}
+        recorded: dict[str, str] = dict(json.loads(raw)) if raw else {
+            s["slot"]: s["key"] for s in self.run["stages"] if s["stage"] == "detect"
+            and s["key"]}
+        split = self.evaluate_split
+        out: dict[str, str] = {}
+        for name, key in recorded.items():
+            parts = name.split(":")
+            if parts[0] == "detect" and len(parts) >= 2:
+                if len(parts) >= 3 and split and parts[2] != split:
+                    continue
+                out[parts[1]] = str(key)
+            else:
+                out[name] = str(key)
+        return out
+
+    def _kinds(self) -> dict[str, str]:
+        """Method -> fusion kind (``identity``, ``late``, ``mmf``) of the config's methods."""
+        from lt3d.fusion.params import resolve_params
+
+        out: dict[str, str] = {}
+        for m in (self.config.get("fusion") or {}).get("methods") or ():
+            try:
+                out[str(m)] = resolve_params(str(m)).method
+            except LT3DError:
+                continue
+        return out
 
     def lidar_method(self) -> MethodData | None:
         lidar_key = self.detector_keys.get("lidar")
+        kinds = self._kinds()
         for m in self.methods:
-            if m.method == LIDAR_METHOD or m.detections_key == lidar_key:
+            if (m.method == LIDAR_METHOD or kinds.get(m.method) == "identity"
+                    or m.detections_key == lidar_key):
                 return m
         return None
 
     def fused_method(self) -> MethodData | None:
+        """The config's first calibrated fusion method, else its last fusion method."""
         lidar = self.lidar_method()
-        rest = [m for m in self.methods if m is not lidar]
-        for m in rest:
-            if m.method == "mmlf":
-                return m
-        return rest[0] if rest else None
+        rest = {m.method: m for m in self.methods if m is not lidar}
+        fusion = self.config.get("fusion") or {}
+        kinds = self._kinds()
+        ranked = [str(m) for m in fusion.get("calibrate") or ()]
+        ranked += [m for m in reversed([str(m) for m in fusion.get("methods") or ()])
+                   if kinds.get(m) != "identity"]
+        for name in ranked:
+            if name in rest:
+                return rest[name]
+        return next(iter(rest.values()), None)
+
+    def empty_groups(self) -> frozenset[str]:
+        """The frequency groups with no GT in the evaluated split."""
+        return frozenset(g for g in GROUPS if not any(
+            self.counts.get(c, 0) for c, cg in self.groups.items() if cg == g))
 
     def display_classes(self) -> list[str]:
         """Classes by group (Many, Medium, Few, none), then by GT count, then name."""
@@ -244,35 +432,58 @@ class _Run:
                                                    -self.counts.get(c, 0), c))
 
 
+def _presets(row: Mapping[str, Any]) -> list[str]:
+    """The run's presets: ``lt3d`` first when evaluated, then the config's order, then names."""
+    have = {m["preset"] for m in row["methods"]}
+    try:
+        order = [str(p) for p in (json.loads(row.get("config_json") or "{}").get("evaluation")
+                                  or {}).get("presets") or ()]
+    except (ValueError, AttributeError):
+        order = []
+    ranked = [PRESET, *order, *sorted(have)]
+    return [p for p in dict.fromkeys(ranked) if p in have]
+
+
+def _method_data(store: Store, m: Mapping[str, Any]) -> MethodData:
+    d = store.root / "evaluations" / m["evaluation_key"]
+    s = d / "metrics_summary.json"
+    return MethodData(m["method"], m["detections_key"], m["evaluation_key"], d,
+                      json.loads(s.read_text()) if s.is_file() else None)
+
+
 def _load_run(store: Store, run: str) -> _Run:
     reg = Registry(store)
     row = reg.run(run)
-    presets = sorted({m["preset"] for m in row["methods"]})
+    presets = _presets(row)
     if not presets:
         raise InputError(f"run {row['run_id']} has no evaluated method", record=row["run_id"],
                          field="run_methods")
-    preset = PRESET if PRESET in presets else presets[0]
+    preset = presets[0]
     note = "" if preset == PRESET else (
         f"The run has no {PRESET!r} evaluation; the tables show preset {preset!r}.")
-    methods = []
-    for m in row["methods"]:
-        if m["preset"] != preset:
-            continue
-        d = store.root / "evaluations" / m["evaluation_key"]
-        s = d / "metrics_summary.json"
-        methods.append(MethodData(m["method"], m["detections_key"], m["evaluation_key"], d,
-                                  json.loads(s.read_text()) if s.is_file() else None))
+    methods = [_method_data(store, m) for m in row["methods"] if m["preset"] == preset]
+    summaries: dict[str, Mapping[str, Any]] = {}
+    for p in presets:
+        for m in row["methods"]:
+            if m["preset"] == p:
+                got = _method_data(store, m).summary
+                if got is not None:
+                    summaries[p] = got
+                    break
     summary = next((m.summary for m in methods if m.summary is not None), None)
     classes: list[str] = list(summary["mean_dist_aps"]) if summary else []
     groups: dict[str, str] = {}
     for g in GROUPS:
         for c in (summary or {}).get("groups", {}).get(g, {}).get("classes", []):
             groups[str(c)] = g
-    metrics = _Metrics(reg.metrics(row["run_id"]), preset)
+    table = reg.metrics(row["run_id"])
+    metrics = _Metrics(table, preset)
+    others = {p: _Metrics(table, p) for p in presets[1:]}
     if not classes:
         classes = sorted({k[2] for k in metrics.values if k[1] == "ap_mean" and k[2]})
     counts, source = _gt_counts(store, row, methods, classes)
-    return _Run(store, row, preset, note, methods, metrics, classes, groups, counts, source)
+    return _Run(store, row, preset, note, methods, metrics, classes, groups, counts, source,
+                others, summaries)
 
 
 def _gt_counts(store: Store, row: Mapping[str, Any], methods: Sequence[MethodData],
@@ -283,7 +494,8 @@ def _gt_counts(store: Store, row: Mapping[str, Any], methods: Sequence[MethodDat
         if gt is not None:
             names = gt.column("class_name").to_numpy(zero_copy_only=False)
             got = _count(names, classes)
-            return got, f"eval_gt.parquet of {m.method} (GT kept by the {PRESET} filters)"
+            preset = (m.summary or {}).get("preset", {}).get("name", PRESET)
+            return got, f"eval_gt.parquet of {m.method} (GT kept by the {preset} filters)"
     meta = next((m.summary for m in methods if m.summary is not None), None) or {}
     dataset = row.get("dataset") or meta.get("dataset", {}).get("name")
     split = row.get("evaluate_split") or meta.get("dataset", {}).get("split")
@@ -307,47 +519,130 @@ def _count(names: Any, classes: Sequence[str]) -> dict[str, int]:
     return {c: int(got.get(c, 0)) for c in classes}
 
 
-# -- sections ------------------------------------------------------------------------------------
-def _method_section(r: _Run) -> list[Block]:
-    run = r.run
-    summary = r.summary
-    preset = summary.get("preset", {})
-    ds = summary.get("dataset", {})
-    fp = str(run.get("fingerprint") or ds.get("fingerprint", "n/a"))
+# -- the run's own blocks ------------------------------------------------------------------------
+def _run_context(r: _Run) -> tuple[tuple[str, str], ...]:
+    """What the run header takes from the evaluations (see :class:`RunPart`)."""
+    ds = r.summary.get("dataset", {})
+    presets = []
+    for p in [r.preset, *r.others]:
+        info = r.summaries.get(p, {}).get("preset", {})
+        presets.append(f"{p} v{info.get('version', '?')} (hash {info.get('config_hash', 'n/a')})")
+    return (("dataset", str(ds.get("name") or "")), ("fingerprint", str(ds.get("fingerprint")
+                                                                        or "")),
+            ("split", str(ds.get("split") or "")), ("presets", "; ".join(presets)))
+
+
+def run_blocks(part: RunPart, run: Mapping[str, Any]) -> list[Block]:
+    """The run's own blocks for a placeholder: its header facts or its stage table."""
+    if part.part == "stages":
+        stages = tuple((str(s["seq"]), s["stage"], s["slot"], s["status"], s["reason"],
+                        f"{s['seconds']:.2f}", s["key"] or "") for s in run["stages"])
+        if not stages:
+            return [Text("No stage recorded for this run.")]
+        return [Table(("#", "stage", "slot", "status", "reason", "seconds", "key"), stages,
+                      "Stages of the run, in order.", "stages")]
+    ctx = dict(part.context)
+    fp = str(run.get("fingerprint") or ctx.get("fingerprint") or "n/a")
+    dataset = run.get("dataset") or ctx.get("dataset") or "n/a"
+    ended = run.get("ended_at")
     facts = [
-        ("run id", r.run_id),
+        ("run id", str(run["run_id"])),
         ("status", str(run.get("status"))),
         ("config", f"{run.get('config_name')} (hash {run.get('config_hash')})"),
         ("code version", str(run.get("code_version"))),
-        ("dataset", f"{r.dataset or 'n/a'} (fingerprint {fp[:16]})"),
+        ("dataset", f"{dataset} (fingerprint {fp[:16]})"),
         ("splits", f"calibrate {run.get('calibrate_split') or 'n/a'},"
-                   f" evaluate {run.get('evaluate_split') or ds.get('split', 'n/a')}"),
-        ("preset", f"{r.preset} v{preset.get('version', '?')}"
-                   f" (hash {preset.get('config_hash', 'n/a')})"),
+                   f" evaluate {run.get('evaluate_split') or ctx.get('split') or 'n/a'}"),
+        ("presets", ctx.get("presets") or "n/a"),
         ("started", _when(run.get("started_at"))),
-        ("ended", _when(run.get("ended_at")) if run.get("ended_at") else "not yet (running)"),
+        ("ended", _when(ended) if ended else "not yet (running)"),
     ]
-    facts += [(f"detector {role}", key) for role, key in sorted(r.detector_keys.items())]
+    raw = run.get("detector_keys")
+    keys: dict[str, str] = dict(json.loads(raw)) if raw else {
+        s["slot"]: s["key"] for s in run["stages"] if s["stage"] == "detect" and s["key"]}
+    for name, key in sorted(keys.items()):
+        parts = name.split(":")
+        label = (f"{parts[1]} ({parts[2]})" if parts[0] == "detect" and len(parts) >= 3
+                 else parts[1] if parts[0] == "detect" and len(parts) == 2 else name)
+        facts.append((f"detector {label}", str(key)))
     if run.get("error"):
         facts.append(("error", str(run["error"])))
-    blocks: list[Block] = [Facts(tuple(facts))]
+    return [Facts(tuple(facts))]
+
+
+def _for_run(sections: Sequence[Section], run: Mapping[str, Any]) -> list[Section]:
+    """The sections with the run's own blocks in place of the placeholders."""
+    out = []
+    for s in sections:
+        blocks: list[Block] = []
+        for b in s.blocks:
+            blocks.extend(run_blocks(b, run) if isinstance(b, RunPart) else [b])
+        out.append(Section(s.id, s.title, blocks))
+    return out
+
+
+SHARED_NOTE = ("This page is the part of the report that every run with these evaluations"
+               " shares; it describes no run. Each run's own page, with its status, start and"
+               " end and its stages, is <store>/runs/<run_id>/report.html.")
+
+
+def _shared(sections: Sequence[Section]) -> list[Section]:
+    """The sections with a note in place of the run's blocks (the shared folder's page)."""
+    out = []
+    for s in sections:
+        blocks: list[Block] = []
+        for b in s.blocks:
+            if isinstance(b, RunPart):
+                if b.part == "facts":
+                    blocks.append(Text(SHARED_NOTE))
+            else:
+                blocks.append(b)
+        out.append(Section(s.id, s.title, blocks))
+    return out
+
+
+# -- sections ------------------------------------------------------------------------------------
+def _banner(r: _Run, prov: Mapping[str, Provenance]) -> tuple[str, ...]:
+    """The SIMULATED banner's paragraphs (none when no input is simulated)."""
+    run_prov = provenance(r.store, sorted(set(r.detector_keys.values())))
+    names = sorted({n for p in [*prov.values(), run_prov] for n in p.simulated})
+    if not names:
+        return ()
+    methods = [m for m, p in prov.items() if p.status == SIMULATED]
+    return (f"{SIMULATED}: the detections of this run come from simulated detectors"
+            f" ({', '.join(names)}), driven by the ground truth and a seed. The numbers exercise"
+            " the pipeline; they are not the results of any real detector."
+            + (f" Methods built on them: {', '.join(methods)}." if methods else ""),)
+
+
+def _method_section(r: _Run, prov: Mapping[str, Provenance]) -> list[Block]:
+    blocks: list[Block] = [RunPart("facts", _run_context(r))]
     if r.preset_note:
         blocks.append(Text(r.preset_note))
-    rows = tuple((m.method, *(pct(v) for v in r.metrics.method_row(m.method)))
+    empty = r.empty_groups()
+    others = list(r.others)
+    cols = ("method", "detections", *METHOD_COLUMNS,
+            *(f"{preset_label(p)} {c}" for p in others for c in OTHER_PRESET_COLUMNS))
+    rows = tuple((m.method, prov[m.method].status,
+                  *(pct(v) for v in r.metrics.method_row(m.method, empty)),
+                  *(pct(v) for p in others for v in r.others[p].official_row(m.method)))
                  for m in r.methods)
-    blocks.append(Table(("method", *METHOD_COLUMNS), rows,
-                        "mAP in percent: All / Many / Medium / Few at LCA 0; hierarchical mAP"
-                        " (All) at LCA 1 and 2; NDS over the preset's classes.", "methods"))
-    series = {m.method: list(r.metrics.method_row(m.method)[:6]) for m in r.methods}
-    blocks.append(Image("methods", plots.method_bars(METHOD_COLUMNS[:6], series),
+    caption = (f"mAP in percent: All / Many / Medium / Few at LCA 0 and hierarchical mAP (All)"
+               f" at LCA 1 and 2, preset {r.preset}; NDS over the preset's classes.")
+    for p in others:
+        caption += (f" {preset_label(p)} mAP / NDS: the mean AP and NDS of preset {p}"
+                    + (" (the official nuScenes detection protocol, 10 classes)."
+                       if p == "nuscenes" else "."))
+    if empty:
+        caption += (f" n/a: {', '.join(g for g in GROUPS if g in empty)} has no GT in the"
+                    " evaluated split (its mean would be 0 by the devkit's convention).")
+    caption += (f" detections: {SIMULATED} when a detector behind the method is simulated.")
+    blocks.append(Table(cols, rows, caption, "methods"))
+    labels = [f"{c}\n({NO_GT})" if c in empty else c for c in METHOD_COLUMNS[:6]]
+    series = {m.method: list(r.metrics.method_row(m.method, empty)[:6]) for m in r.methods}
+    blocks.append(Image("methods", plots.method_bars(labels, series),
                         "mAP per frequency group and method"))
-    stages = tuple((str(s["seq"]), s["stage"], s["slot"], s["status"], s["reason"],
-                    f"{s['seconds']:.2f}", s["key"] or "") for s in run["stages"])
-    if stages:
-        blocks.append(Table(("#", "stage", "slot", "status", "reason", "seconds", "key"), stages,
-                            "Stages of the run, in order.", "stages"))
-    else:
-        blocks.append(Text("No stage recorded for this run."))
+    blocks.append(RunPart("stages"))
     return blocks
 
 
@@ -452,39 +747,95 @@ def _bin_label(lo: float, hi: float) -> str:
     return "all" if math.isinf(hi) and lo == 0 else f"{lo:g}-{hi:g} m"
 
 
-def _distance_visibility_section(r: _Run) -> list[Block]:
+def _bin_order(b: tuple[float, float]) -> tuple[bool, float, float]:
+    return (math.isinf(b[1]), b[0], b[1])
+
+
+def _class_ranges(r: _Run) -> dict[str, float]:
+    """The preset's evaluation range per class (from the summary's ``cfg``, else the preset)."""
+    got = (r.summary.get("cfg") or {}).get("class_range") or {}
+    if got:
+        return {str(c): float(v) for c, v in got.items()}
+    from lt3d.metrics.presets import load_preset
+
+    try:
+        return load_preset(r.preset).class_range()
+    except LT3DError:
+        return {}
+
+
+def _distance_section(r: _Run) -> list[Block]:
     blocks: list[Block] = []
     dist = {m.method: m.table("breakdown_distance") for m in r.methods}
     have = {k: v for k, v in dist.items() if v is not None}
     if have:
         first = next(iter(have.values()))
-        bins = list(dict.fromkeys(zip(first.column("bin_lo_m").to_pylist(),
-                                      first.column("bin_hi_m").to_pylist(), strict=True)))
+        bins = sorted(set(zip(first.column("bin_lo_m").to_pylist(),
+                              first.column("bin_hi_m").to_pylist(), strict=True)),
+                      key=_bin_order)
         series: dict[str, list[float]] = {}
         gts: list[int] = []
+        n_classes: list[int] = []
         for method, t in have.items():
             vals = []
-            gts = []
+            gts, n_classes = [], []
             for lo, hi in bins:
                 sub = t.filter((pc.field("bin_lo_m") == lo) & (pc.field("bin_hi_m") == hi))
                 ngt = sub.column("num_gt").to_numpy()
                 ap = sub.column("ap").to_numpy()
                 vals.append(float(ap[ngt > 0].mean()) if (ngt > 0).any() else float("nan"))
                 gts.append(int(ngt.sum()))
+                n_classes.append(int(sub.num_rows))
             series[method] = vals
         labels = [_bin_label(lo, hi) for lo, hi in bins]
+        ranges = _class_ranges(r)
+        by_range: dict[float, list[str]] = {}
+        for c in r.classes:
+            if c in ranges:
+                by_range.setdefault(ranges[c], []).append(c)
+        blocks.append(Text(
+            "Ego-distance bins of 10 m over each class's evaluation range (the preset's class"
+            " range, beyond which the evaluation keeps no box), and the whole range (all); a bin"
+            " covers the classes whose range reaches into it. Class ranges: " + "; ".join(
+                f"{v:g} m: {', '.join(cs)}" for v, cs in sorted(by_range.items(), reverse=True))
+            + "."))
         blocks.append(Image("ap-by-distance", plots.breakdown_bars(
             labels, series, "mAP (%) over classes with GT in the bin", "AP by ego distance",
             [f"{n} GT" for n in gts]), "AP by distance bin"))
-        blocks.append(Table(("bin", "GT", *series), tuple(
-            (lab, str(n), *(pct(series[m][i]) for m in series))
-            for i, (lab, n) in enumerate(zip(labels, gts, strict=True))),
+        blocks.append(Table(("bin", "classes", "GT", *series), tuple(
+            (lab, str(k), str(n), *(pct(series[m][i]) for m in series))
+            for i, (lab, k, n) in enumerate(zip(labels, n_classes, gts, strict=True))),
             "mAP (%) per ego-distance bin: GT and predictions both restricted to the bin; mean"
-            " AP over the thresholds (LCA 0) of the classes with GT in the bin.", "distance"))
+            " AP over the thresholds (LCA 0) of the classes with GT in the bin. classes: the"
+            " classes evaluated in the bin (their range reaches into it); n/a: no GT in the"
+            " bin.", "distance"))
+        fused = r.fused_method()
+        shown = fused.method if fused is not None and fused.method in have else next(iter(have))
+        t = have[shown]
+        cells = {(lo, hi, c): (int(n), float(a)) for lo, hi, c, n, a in zip(
+            t.column("bin_lo_m").to_pylist(), t.column("bin_hi_m").to_pylist(),
+            t.column("class_name").to_pylist(), t.column("num_gt").to_pylist(),
+            t.column("ap").to_pylist(), strict=True)}
+        rows = []
+        for c in r.display_classes():
+            row = [c, f"{ranges[c]:g}" if c in ranges else "n/a"]
+            for lo, hi in bins:
+                got = cells.get((lo, hi, c))
+                row.append("-" if got is None else pct(got[1]) if got[0] > 0 else "n/a")
+            rows.append(tuple(row))
+        blocks.append(Table(("class", "range (m)", *labels), tuple(rows),
+                            f"AP (%) of {shown} per class and ego-distance bin (LCA 0, mean over"
+                            " the thresholds); -: the bin lies beyond the class's range; n/a: no"
+                            " GT of the class in the bin.", "distance-classes"))
     lacking = [k for k, v in dist.items() if v is None]
     if lacking:
         blocks.append(Text("No distance breakdown recorded for " + ", ".join(lacking)
                            + " (breakdown_distance.parquet is missing in the evaluation)."))
+    return blocks
+
+
+def _distance_visibility_section(r: _Run) -> list[Block]:
+    blocks = _distance_section(r)
     vis = {m.method: m.table("breakdown_visibility") for m in r.methods}
     vhave = {k: v for k, v in vis.items() if v is not None}
     if vhave:
@@ -536,28 +887,38 @@ def _read_ablation(path: Path) -> list[tuple[str, tuple[float, ...]]]:
                          ) from None
 
 
+def _no_gt(values: tuple[float, ...], empty: frozenset[str]) -> tuple[float, ...]:
+    """An ablation row (METHOD_COLUMNS) with the groups without GT undefined."""
+    return tuple(float("nan") if c in empty else v
+                 for c, v in zip(METHOD_COLUMNS, values, strict=True))
+
+
 def _ablation_section(r: _Run) -> list[Block]:
     path = ablation_file(r.store, r.run_id, r.run.get("stages") or ())
     cols = ("row", *METHOD_COLUMNS)
+    empty = r.empty_groups()
     if path.is_file():
-        rows = _read_ablation(path)
+        rows = [(name, _no_gt(vals, empty)) for name, vals in _read_ablation(path)]
         blocks: list[Block] = [Text(
             f"From {path.name} (the run's ablate stage, or lt3d ablate --out). Its calibrated "
             "rows are tuned on the evaluated split itself, as the paper's ablation is; the "
             "method table's MMLF is calibrated on the calibrate split.")]
     else:
         present = {m.method for m in r.methods}
-        rows = [(name, r.metrics.method_row(method))
+        rows = [(name, r.metrics.method_row(method, empty))
                 for method, name in _ABLATION_ORDER.items() if method in present]
         blocks = [Text(
-            f"{NO_ABLATION} (no {path.relative_to(r.store.root)} in the store; write one with"
-            " `lt3d ablate ... --out` there)." + (
+            f"{NO_ABLATION} (no ablate stage, and no ablation/<run_id>.json of the run in the"
+            " store; `lt3d ablate ... --out <store>/ablation/<run_id>.json` writes one, which"
+            " `lt3d report RUN` then shows)." + (
                 " The rows below are the run's own evaluated methods in ablation order; the"
                 " calibration rows (+ calibration, + probabilistic fusion) need `lt3d ablate`."
                 if rows else ""))]
     if rows:
         blocks.append(Table(cols, tuple((name, *(pct(v) for v in vals)) for name, vals in rows),
-                            "mAP in percent, as the method table.", "ablation"))
+                            "mAP in percent, as the method table" + (
+                                f" (n/a: {', '.join(g for g in GROUPS if g in empty)} has no GT"
+                                " in the evaluated split)." if empty else "."), "ablation"))
         blocks.append(Image("ablation", plots.ablation_bars(
             [n for n, _ in rows], METHOD_COLUMNS, [v for _, v in rows]), "ablation rows"))
     grid = path.with_name(f"{path.stem}-grid.json")
@@ -566,15 +927,17 @@ def _ablation_section(r: _Run) -> list[Block]:
             "The camera detector x matching grid (the paper's 2D vs 3D camera detectors, "
             "image-plane vs 3D matching), All / Many / Medium / Few mAP (LCA 0)."))
         blocks.append(Table(("camera detector", "matching", "method", "All", "Many", "Medium",
-                             "Few"), _read_grid(grid), "mAP in percent.", "matching-grid"))
+                             "Few"), _read_grid(grid, empty), "mAP in percent.",
+                            "matching-grid"))
     return blocks
 
 
-def _read_grid(path: Path) -> tuple[tuple[str, ...], ...]:
+def _read_grid(path: Path, empty: frozenset[str] = frozenset()) -> tuple[tuple[str, ...], ...]:
     try:
         doc = json.loads(path.read_text())
         return tuple((str(c["detector"]), str(c["matching"]), str(c["method"]),
-                      *(pct(float(c[k])) for k in ("all", "many", "medium", "few")))
+                      *(pct(float("nan") if k.capitalize() in empty else float(c[k]))
+                        for k in ("all", "many", "medium", "few")))
                      for c in doc)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"expected the cells of the matching grid ({exc})", file=str(path)
@@ -627,19 +990,26 @@ def _gallery_section(r: _Run, max_examples: int) -> list[Block]:
         stem = f"gallery-{i:02d}-{ex.event.kind}-{_slug(ex.event.method)}"
         if ex.camera_png is not None:
             blocks.append(Image(f"{stem}-camera", ex.camera_png, f"example {i}: camera",
-                                f"{i}. {ex.caption}"))
+                                f"{i}. {ex.caption}", ex.camera_layout.as_dict()
+                                if ex.camera_layout is not None else None))
         blocks.append(Image(f"{stem}-bev", ex.bev_png, f"example {i}: BEV",
-                            "" if ex.camera_png is not None else f"{i}. {ex.caption}"))
+                            "" if ex.camera_png is not None else f"{i}. {ex.caption}",
+                            ex.bev_layout.as_dict() if ex.bev_layout is not None else None))
     return blocks
 
 
-def build_sections(store: Store | str | Path | None, run: str,
-                   max_examples: int = 6) -> tuple[str, list[Section]]:
-    """The run id and the report's sections (the ids and titles of :data:`SECTIONS`)."""
+def build_document(store: Store | str | Path | None, run: str, max_examples: int = 6
+                   ) -> tuple[dict[str, Any], Document]:
+    """The run's registry row and its report document.
+
+    The document holds the sections of :data:`SECTIONS`, with :class:`RunPart` placeholders
+    where the run's own blocks go.
+    """
     st = store if isinstance(store, Store) else Store(store)
     r = _load_run(st, run)
+    prov = {m.method: provenance(st, [m.detections_key]) for m in r.methods}
     build = {
-        "method-table": lambda: _method_section(r),
+        "method-table": lambda: _method_section(r, prov),
         "class-histogram": lambda: _histogram_section(r),
         "ap-per-class": lambda: _ap_section(r),
         "pr-curves": lambda: _pr_section(r),
@@ -648,7 +1018,72 @@ def build_sections(store: Store | str | Path | None, run: str,
         "ablation": lambda: _ablation_section(r),
         "gallery": lambda: _gallery_section(r, max_examples),
     }
-    return r.run_id, [Section(sid, title, build[sid]()) for sid, title in SECTIONS]
+    sections = [Section(sid, title, build[sid]()) for sid, title in SECTIONS]
+    return r.run, Document(_banner(r, prov), sections)
+
+
+def build_sections(store: Store | str | Path | None, run: str,
+                   max_examples: int = 6) -> tuple[str, list[Section]]:
+    """The run id and the report's sections, the run's own blocks in place."""
+    row, doc = build_document(store, run, max_examples)
+    return str(row["run_id"]), _for_run(doc.sections, row)
+
+
+# -- the document as data ------------------------------------------------------------------------
+def _block_json(b: Block) -> dict[str, Any]:
+    if isinstance(b, Text):
+        return {"type": "text", "text": b.text}
+    if isinstance(b, Facts):
+        return {"type": "facts", "items": [list(i) for i in b.items]}
+    if isinstance(b, Table):
+        return {"type": "table", "columns": list(b.columns), "rows": [list(r) for r in b.rows],
+                "caption": b.caption, "table_id": b.table_id}
+    if isinstance(b, Image):
+        return {"type": "image", "name": b.name, "alt": b.alt, "caption": b.caption,
+                "layout": b.layout}
+    return {"type": "run", "part": b.part, "context": [list(i) for i in b.context]}
+
+
+def _block_from(d: Mapping[str, Any], figures: Path) -> Block:
+    kind = d["type"]
+    if kind == "text":
+        return Text(str(d["text"]))
+    if kind == "facts":
+        return Facts(tuple((str(k), str(v)) for k, v in d["items"]))
+    if kind == "table":
+        return Table(tuple(d["columns"]), tuple(tuple(r) for r in d["rows"]), d["caption"],
+                     d["table_id"])
+    if kind == "image":
+        return Image(d["name"], (figures / f"{d['name']}.png").read_bytes(), d["alt"],
+                     d["caption"], d.get("layout"))
+    if kind == "run":
+        return RunPart(str(d["part"]), tuple((str(k), str(v)) for k, v in d["context"]))
+    raise ValueError(f"unknown block type {kind!r}")
+
+
+def document_json(doc: Document) -> str:
+    """The document as JSON (figures by name; the PNGs are in ``figures/``)."""
+    return json.dumps({"version": DOCUMENT_VERSION, "banner": list(doc.banner), "sections": [
+        {"id": s.id, "title": s.title, "blocks": [_block_json(b) for b in s.blocks]}
+        for s in doc.sections]}, indent=1, sort_keys=True) + "\n"
+
+
+def read_document(folder: Path) -> Document:
+    """The document of a shared report folder (:func:`write_shared_report`).
+
+    Raises:
+        InputError: no readable document there.
+    """
+    path = Path(folder) / DOCUMENT
+    try:
+        data = json.loads(path.read_text())
+        if data.get("version") != DOCUMENT_VERSION:
+            raise ValueError(f"version {data.get('version')}, expected {DOCUMENT_VERSION}")
+        return Document(tuple(data["banner"]), [
+            Section(s["id"], s["title"], [_block_from(b, path.parent / "figures")
+                                          for b in s["blocks"]]) for s in data["sections"]])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"expected a report document ({exc})", file=str(path)) from None
 
 
 # -- rendering -----------------------------------------------------------------------------------
@@ -659,10 +1094,14 @@ h1 { font-size: 1.6rem; margin-bottom: 0.2rem; }
 h2 { font-size: 1.25rem; border-bottom: 2px solid #ddd; padding-bottom: 0.2rem;
      margin-top: 2.2rem; }
 nav a { margin-right: 0.8rem; }
+.banner { background: #fff3cd; border: 2px solid #d39e00; color: #5c4400; padding: 0.6rem 1rem;
+          margin: 0.8rem 0; font-size: 0.95rem; max-width: 1000px; }
+.banner strong { color: #8a1c00; letter-spacing: 0.05em; }
 table { border-collapse: collapse; margin: 0.8rem 0; font-size: 0.88rem; }
 th, td { border: 1px solid #ccc; padding: 0.25rem 0.55rem; text-align: left; }
 th { background: #f3f3f3; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; }
+td.sim { color: #8a1c00; font-weight: 600; }
 caption { caption-side: bottom; font-size: 0.8rem; color: #555; text-align: left;
           padding-top: 0.3rem; }
 dl { display: grid; grid-template-columns: max-content auto; gap: 0.15rem 1rem;
@@ -679,12 +1118,24 @@ _SCRIPT = """
 window.addEventListener("load", function () {
   var imgs = Array.prototype.slice.call(document.images);
   var ok = imgs.every(function (im) { return im.complete && im.naturalWidth > 0; });
+  imgs.forEach(function (im) {
+    im.setAttribute("data-natural", im.naturalWidth + "x" + im.naturalHeight);
+  });
   document.body.setAttribute("data-images", String(imgs.length));
   document.body.setAttribute("data-images-ok", ok ? "true" : "false");
 });
 """.strip()
 
 _NUM = re.compile(r"^(-?[0-9.]+|n/a)$")
+
+
+def _cell(j: int, v: str) -> str:
+    e = html.escape
+    if j and _NUM.match(v):
+        return f'<td class="num">{e(v)}</td>'
+    if v == SIMULATED:
+        return f'<td class="sim">{e(v)}</td>'
+    return f"<td>{e(v)}</td>"
 
 
 def _html_block(b: Block) -> str:
@@ -696,21 +1147,23 @@ def _html_block(b: Block) -> str:
         return f"<dl>{items}</dl>"
     if isinstance(b, Table):
         head = "".join(f"<th>{e(c)}</th>" for c in b.columns)
-        body = "".join(
-            "<tr>" + "".join(
-                f'<td class="num">{e(v)}</td>' if j and _NUM.match(v) else f"<td>{e(v)}</td>"
-                for j, v in enumerate(row)) + "</tr>"
-            for row in b.rows)
+        body = "".join("<tr>" + "".join(_cell(j, v) for j, v in enumerate(row)) + "</tr>"
+                       for row in b.rows)
         ident = f' id="table-{e(b.table_id)}"' if b.table_id else ""
         cap = f"<caption>{e(b.caption)}</caption>" if b.caption else ""
         return f"<table{ident}>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    if isinstance(b, RunPart):
+        raise ValueError("a run placeholder left in the sections (see _for_run)")
     data = base64.b64encode(b.png).decode("ascii")
     cap = f"<figcaption>{e(b.caption)}</figcaption>" if b.caption else ""
-    return f'<figure><img src="data:image/png;base64,{data}" alt="{e(b.alt)}">{cap}</figure>'
+    layout = (f' data-layout="{e(json.dumps(b.layout, sort_keys=True))}"'
+              if b.layout is not None else "")
+    return (f'<figure id="figure-{e(b.name)}"{layout}><img src="data:image/png;base64,{data}"'
+            f' alt="{e(b.alt)}">{cap}</figure>')
 
 
-def render_html(title: str, sections: Sequence[Section]) -> str:
-    """The self-contained page."""
+def render_html(title: str, sections: Sequence[Section], banner: Sequence[str] = ()) -> str:
+    """The self-contained page (``banner``: the SIMULATED banner's paragraphs)."""
     e = html.escape
     nav = " ".join(f'<a href="#{s.id}">{e(s.title)}</a>' for s in sections)
     parts = [
@@ -724,8 +1177,12 @@ def render_html(title: str, sections: Sequence[Section]) -> str:
         "</head>",
         "<body>",
         f"<h1>{e(title)}</h1>",
-        f"<nav>{nav}</nav>",
     ]
+    for text in banner:
+        head, sep, tail = text.partition(": ")
+        body = f"<strong>{e(head)}</strong>{e(sep)}{e(tail)}" if sep else e(text)
+        parts.append(f'<div class="banner" id="banner-simulated" role="alert">{body}</div>')
+    parts.append(f"<nav>{nav}</nav>")
     for s in sections:
         parts.append(f'<section id="{e(s.id)}">')
         parts.append(f"<h2>{e(s.title)}</h2>")
@@ -751,13 +1208,18 @@ def _md_block(b: Block) -> str:
         if b.caption:
             lines += ["", f"*{b.caption}*"]
         return "\n".join(lines)
+    if isinstance(b, RunPart):
+        raise ValueError("a run placeholder left in the sections (see _for_run)")
     out = f"![{b.alt}](figures/{b.name}.png)"
     return out + (f"\n\n*{b.caption}*" if b.caption else "")
 
 
-def render_markdown(title: str, sections: Sequence[Section]) -> str:
+def render_markdown(title: str, sections: Sequence[Section], banner: Sequence[str] = ()) -> str:
     """The Markdown twin (figures referenced as ``figures/<name>.png``)."""
     parts = [f"# {title}", ""]
+    for text in banner:
+        head, sep, tail = text.partition(": ")
+        parts += [f"> **{head}**{sep}{tail}" if sep else f"> {text}", ""]
     for s in sections:
         parts += [f"## {s.title}", "", f'<a id="{s.id}"></a>', ""]
         for b in s.blocks:
@@ -765,14 +1227,42 @@ def render_markdown(title: str, sections: Sequence[Section]) -> str:
     return "\n".join(parts)
 
 
+def run_title(run_id: str) -> str:
+    """The title of a run's page."""
+    return f"lt3d report: run {run_id}"
+
+
+def _write(st: Store, out: Path, title: str, sections: Sequence[Section],
+           banner: Sequence[str], document: Document | None = None, *,
+           record: bool = True) -> ReportPaths:
+    """Write a page (and, with ``document``, the shared document) into ``out``, whole."""
+    names = [b.name for s in sections for b in s.blocks if isinstance(b, Image)]
+    if len(set(names)) != len(names):
+        raise ValueError(f"figure names: expected unique names, got {names}")
+    # one writer per report folder (``lt3d gc`` leaves a held folder's staging alone)
+    with st.lock("report", out.name), staged_dir(out, record=record) as tmp:
+        (tmp / "figures").mkdir(parents=True)
+        for s in sections:
+            for b in s.blocks:
+                if isinstance(b, Image):
+                    (tmp / "figures" / f"{b.name}.png").write_bytes(b.png)
+        if document is not None:
+            (tmp / DOCUMENT).write_text(document_json(document), encoding="utf-8")
+        (tmp / "report.html").write_text(render_html(title, sections, banner), encoding="utf-8")
+        (tmp / "report.md").write_text(render_markdown(title, sections, banner),
+                                       encoding="utf-8")
+    return ReportPaths(out / "report.html", out / "report.md", out / "figures")
+
+
 def write_report(store: Store | str | Path | None, run_id: str, out_dir: str | Path | None = None,
                  *, max_examples: int = 6) -> ReportPaths:
-    """Write the report of a run (module docstring); ``run_id`` as :meth:`Registry.resolve`.
+    """Write the whole report of a run (module docstring); ``run_id`` as :meth:`Registry.resolve`.
 
     Args:
         store: the store (or its root).
         run_id: a run id, unique prefix, ``latest`` or ``latest~N``.
-        out_dir: the report folder (default ``<store>/reports/<run_id>``); replaced whole.
+        out_dir: the report folder (default ``<store>/runs/<run_id>``, the run's page);
+            replaced whole.
         max_examples: the most gallery examples.
 
     Returns:
@@ -783,19 +1273,59 @@ def write_report(store: Store | str | Path | None, run_id: str, out_dir: str | P
         InputError: the run has no evaluation, or a file it names is malformed.
     """
     st = store if isinstance(store, Store) else Store(store)
-    rid, sections = build_sections(st, run_id, max_examples)
-    out = Path(out_dir) if out_dir is not None else st.root / "reports" / rid
-    title = f"lt3d report: run {rid}"
-    names = [b.name for s in sections for b in s.blocks if isinstance(b, Image)]
-    if len(set(names)) != len(names):
-        raise ValueError(f"figure names: expected unique names, got {names}")
-    # one writer per report folder (``lt3d gc`` leaves a held folder's staging alone)
-    with st.lock("report", out.name), staged_dir(out) as tmp:
-        (tmp / "figures").mkdir(parents=True)
-        for s in sections:
-            for b in s.blocks:
-                if isinstance(b, Image):
-                    (tmp / "figures" / f"{b.name}.png").write_bytes(b.png)
-        (tmp / "report.html").write_text(render_html(title, sections), encoding="utf-8")
-        (tmp / "report.md").write_text(render_markdown(title, sections), encoding="utf-8")
-    return ReportPaths(out / "report.html", out / "report.md", out / "figures")
+    row, doc = build_document(st, run_id, max_examples)
+    rid = str(row["run_id"])
+    out = Path(out_dir) if out_dir is not None else run_page_dir(st, rid)
+    return _write(st, out, run_title(rid), _for_run(doc.sections, row), doc.banner)
+
+
+def write_shared_report(store: Store | str | Path | None, run_id: str, out_dir: str | Path, *,
+                        max_examples: int = 6) -> ReportPaths:
+    """Write the shared part of a run's report into ``out_dir`` (the ``report`` stage's artifact).
+
+    ``report.json`` (the document, the run's own blocks as placeholders), ``figures/`` and a
+    page of the shared part that describes no run (module docstring). The caller commits the
+    folder's file record (the stage writes into its own staging folder).
+    """
+    st = store if isinstance(store, Store) else Store(store)
+    _, doc = build_document(st, run_id, max_examples)
+    out = Path(out_dir)
+    title = f"lt3d report {out.name}: the part every run with these evaluations shares"
+    return _write(st, out, title, _shared(doc.sections), doc.banner, doc)
+
+
+def run_page_dir(store: Store, run_id: str) -> Path:
+    """Where a run's own page goes: ``<store>/runs/<run_id>/``."""
+    return store.root / RUN_PAGES / run_id
+
+
+def write_run_report(store: Store | str | Path | None, run_id: str, shared_dir: str | Path,
+                     out_dir: str | Path | None = None) -> ReportPaths:
+    """Write a run's own page from a shared report folder and the run's registry row.
+
+    No figure is drawn: the figures and tables are the shared document's; the run's header
+    (status, start, end, error) and stages are read from the registry now.
+
+    Args:
+        store: the store (or its root).
+        run_id: the run (as :meth:`Registry.resolve`).
+        shared_dir: the report stage's folder (:func:`write_shared_report`).
+        out_dir: the page's folder (default :func:`run_page_dir`); replaced whole.
+
+    Raises:
+        InputError: ``shared_dir`` holds no report document.
+    """
+    st = store if isinstance(store, Store) else Store(store)
+    with st.lock("report", Path(shared_dir).name, shared=True):
+        doc = read_document(Path(shared_dir))
+    row = Registry(st).run(run_id)
+    rid = str(row["run_id"])
+    out = Path(out_dir) if out_dir is not None else run_page_dir(st, rid)
+    return _write(st, out, run_title(rid), _for_run(doc.sections, row), doc.banner,
+                  record=True)
+
+
+def has_document(folder: str | Path) -> bool:
+    """Whether a report folder holds a shared document (a page can be rendered from it)."""
+    return (Path(folder) / DOCUMENT).is_file()
+

@@ -1,20 +1,30 @@
 """The report's figures: matplotlib ``Figure`` objects (no pyplot state) rendered to PNG bytes.
 
-Every function takes plain data (sequences, mappings, arrays) and returns PNG bytes. Rendering is
-deterministic: fixed figure sizes and dpi, the Agg canvas, and no ``Software`` or date metadata
-in the PNG, so the same data gives the same bytes on the same matplotlib and fonts.
+Every function takes plain data (sequences, mappings, arrays) and returns PNG bytes (the BEV
+also its :class:`FigureLayout`). Rendering is deterministic: fixed figure sizes and dpi, the Agg
+canvas, and no ``Software`` or date metadata in the PNG, so the same data gives the same bytes on
+the same matplotlib and fonts.
+
+Labels next to boxes (the BEV here, the camera images in :mod:`lt3d.reports.gallery`) are placed
+by :func:`place_labels`: greedily, in priority order, each at the first candidate position around
+its box that stays inside the plot and overlaps no label placed before it; a label with no free
+position becomes a numbered marker (placed the same way) whose text is listed beside the plot.
+The placements are returned as data (:class:`FigureLayout`), so a test can check them.
 """
 
 from __future__ import annotations
 
 import io
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Patch, Polygon
+from matplotlib.patches import Patch, Polygon, Rectangle
 
 from lt3d.typing import NDArrayF64, NDArrayI64
 
@@ -246,26 +256,141 @@ def ablation_bars(rows: Sequence[str], columns: Sequence[str],
     return to_png(fig)
 
 
+# -- label placement -----------------------------------------------------------------------------
+Rect = tuple[float, float, float, float]
+"""``(x0, y0, x1, y1)`` in image pixels, y down, ``x0 <= x < x1``, ``y0 <= y < y1``."""
+
+
+def overlaps(a: Rect, b: Rect) -> bool:
+    """Whether two rectangles share area (touching edges do not)."""
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def _candidates(anchor: Rect, w: float, h: float, gap: float) -> Iterator[tuple[float, float]]:
+    """Top-left corners to try for a ``w`` x ``h`` label of the box ``anchor``, best first."""
+    x0, y0, x1, y1 = anchor
+    yield x0, y0 - h - gap  # above, left-aligned
+    yield x0, y1 + gap  # below, left-aligned
+    yield x1 - w, y0 - h - gap  # above, right-aligned
+    yield x1 - w, y1 + gap  # below, right-aligned
+    yield x1 + gap, y0  # right of the box
+    yield x0 - w - gap, y0  # left of the box
+    yield x1 + gap, y1 - h
+    yield x0 - w - gap, y1 - h
+    yield x0 + gap, y0 + gap  # inside, top-left
+    for k in range(1, 13):  # stacked further above and below, then also beside
+        for x in (x0, x1 - w, x1 + gap, x0 - w - gap):
+            yield x, y0 - h - gap - k * (h + gap)
+            yield x, y1 + gap + k * (h + gap)
+
+
+def place_labels(sizes: Sequence[tuple[float, float]], anchors: Sequence[Rect], bounds: Rect,
+                 taken: Sequence[Rect] = (), gap: float = 1.0) -> list[Rect | None]:
+    """Greedy label placement: each label, in order, at its first free candidate position.
+
+    Args:
+        sizes: (N,) label width and height, pixels.
+        anchors: (N,) the box each label names.
+        bounds: the area labels must stay inside (the plot).
+        taken: rectangles labels must not overlap (labels already placed).
+        gap: pixels between a label and its box.
+
+    Returns:
+        (N,) the label rectangles (inside ``bounds``, pairwise disjoint and disjoint from
+        ``taken``), None where no candidate is free.
+    """
+    placed: list[Rect] = list(taken)
+    out: list[Rect | None] = []
+    bx0, by0, bx1, by1 = bounds
+    for (w, h), anchor in zip(sizes, anchors, strict=True):
+        got: Rect | None = None
+        if w <= bx1 - bx0 and h <= by1 - by0:
+            for x, y in _candidates(anchor, w, h, gap):
+                x = min(max(x, bx0), bx1 - w)
+                y = min(max(y, by0), by1 - h)
+                rect = (x, y, x + w, y + h)
+                if not any(overlaps(rect, p) for p in placed):
+                    got = rect
+                    break
+        if got is not None:
+            placed.append(got)
+        out.append(got)
+    return out
+
+
+@dataclass(frozen=True)
+class PlacedLabel:
+    """A label drawn on a figure: its text, rectangle (image pixels, y down) and kind.
+
+    Kinds: ``label`` (the text beside its box), ``marker`` (a number whose text is in the key).
+    """
+
+    text: str
+    rect: Rect
+    kind: str = "label"
+
+
+@dataclass(frozen=True)
+class FigureLayout:
+    """Where things are in a rendered figure (image pixels, y down).
+
+    Attributes:
+        size: the image's width and height.
+        plot: the plot area (the axes, or the camera image itself).
+        legend: the legend's rectangle (outside the plot).
+        labels: the labels placed in the plot.
+        key: the rectangle of the key of numbered markers (outside the plot), if any.
+    """
+
+    size: tuple[int, int]
+    plot: Rect
+    legend: Rect
+    labels: tuple[PlacedLabel, ...]
+    key: Rect | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: rectangles as lists, labels as ``[x0, y0, x1, y1, text, kind]``."""
+        return {"size": list(self.size), "plot": [float(v) for v in self.plot],
+                "legend": [float(v) for v in self.legend],
+                "key": None if self.key is None else [float(v) for v in self.key],
+                "labels": [[*(float(v) for v in lab.rect), lab.text, lab.kind]
+                           for lab in self.labels]}
+
+
 BevBox = tuple[NDArrayF64, str, str]
 """A footprint to draw: ((4, 2) corners x/y in metres, the kind (a key of BOX_COLOURS), a label
 or "")."""
 
+_BEV_FONT = 7
+_LABEL_PAD_PX = 2.0
+
+
+def _display_rect(bbox: Any, height: float) -> Rect:
+    """A matplotlib display bbox (y up) as image pixels (y down)."""
+    return (float(bbox.x0), height - float(bbox.y1), float(bbox.x1), height - float(bbox.y0))
+
 
 def bev(boxes: Sequence[BevBox], title: str, half_range_m: float = 50.0,
-        focus_xy: tuple[float, float] | None = None) -> bytes:
+        focus_xy: tuple[float, float] | None = None) -> tuple[bytes, FigureLayout]:
     """A top-down view in the LiDAR frame (x forward, y left) with box footprints.
 
     The front edge of each footprint (its first two corners) is drawn thicker to show the
-    heading.
+    heading. The legend is outside the axes (on the right); the labels are placed by
+    :func:`place_labels` in the order given (numbered markers listed under the legend when no
+    position is free).
 
     Args:
         boxes: the footprints (see :data:`BevBox`).
         title: the title.
         half_range_m: the view spans ``[-r, r]`` on both axes (around the ego).
         focus_xy: a point to ring (the example's box).
+
+    Returns:
+        The PNG and where its plot, legend and labels are.
     """
-    fig = Figure(figsize=(5.0, 5.0), layout="constrained")
+    fig = Figure(figsize=(6.6, 5.0), dpi=DPI, layout="constrained")
     ax = fig.add_subplot()
+    screen: list[tuple[NDArrayF64, str, str]] = []
     for xy, kind, label in boxes:
         colour = BOX_COLOURS[kind]
         # Plot y to the left: screen x = -y, screen y = x (forward is up).
@@ -274,9 +399,7 @@ def bev(boxes: Sequence[BevBox], title: str, half_range_m: float = 50.0,
         ax.add_patch(Polygon(pts, closed=True, fill=False, edgecolor=colour, linewidth=width))
         ax.plot(pts[:2, 0], pts[:2, 1], color=colour, linewidth=2.4 if kind == "event" else 1.6)
         if label:
-            ax.text(float(pts[:, 0].max()) + 0.8, float(pts[:, 1].mean()), label, fontsize=7,
-                    color=colour, va="center",
-                    bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none", "pad": 1})
+            screen.append((pts, kind, label))
     if focus_xy is not None:
         ax.add_patch(Polygon(_ring(-focus_xy[1], focus_xy[0], 4.0), closed=True, fill=False,
                              edgecolor=BOX_COLOURS["event"], linewidth=1.0, linestyle=":"))
@@ -291,8 +414,71 @@ def bev(boxes: Sequence[BevBox], title: str, half_range_m: float = 50.0,
     handles = [Patch(edgecolor=BOX_COLOURS[k], facecolor="none", label=lab)
                for k, lab in (("gt", "GT"), ("lidar", "LiDAR"), ("fused", "other changes"),
                               ("event", "this example"))]
-    ax.legend(handles=handles, loc="lower right", fontsize=7)
-    return to_png(fig)
+    legend = ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                       borderaxespad=0.0, fontsize=_BEV_FONT)
+    # Lay the figure out once with the legend outside the axes, then freeze that layout: the
+    # labels are placed in the pixels of the final image.
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()  # type: ignore[no-untyped-call]
+    fig.set_layout_engine("none")
+    renderer = canvas.get_renderer()  # type: ignore[no-untyped-call]
+    width_px, height_px = float(fig.bbox.width), float(fig.bbox.height)
+    plot = _display_rect(ax.get_window_extent(renderer), height_px)
+    legend_rect = _display_rect(legend.get_window_extent(renderer), height_px)
+
+    def text_at(rect: Rect, text: str, colour: str) -> None:
+        fig.add_artist(Rectangle((rect[0] / width_px, 1.0 - rect[3] / height_px),
+                                 (rect[2] - rect[0]) / width_px, (rect[3] - rect[1]) / height_px,
+                                 transform=fig.transFigure, facecolor="white", alpha=0.85,
+                                 edgecolor=colour, linewidth=0.6, zorder=5))
+        fig.text((rect[0] + _LABEL_PAD_PX) / width_px,
+                 1.0 - (rect[3] - _LABEL_PAD_PX) / height_px, text, fontsize=_BEV_FONT,
+                 color=colour, ha="left", va="bottom", zorder=6)
+
+    def size_of(text: str) -> tuple[float, float]:
+        t = fig.text(0.0, 0.0, text, fontsize=_BEV_FONT)
+        ext = t.get_window_extent(renderer)
+        t.remove()
+        return (float(np.ceil(ext.width)) + 2 * _LABEL_PAD_PX,
+                float(np.ceil(ext.height)) + 2 * _LABEL_PAD_PX)
+
+    anchors: list[Rect] = []
+    for pts, _, _ in screen:
+        d = ax.transData.transform(pts)
+        anchors.append((float(d[:, 0].min()), height_px - float(d[:, 1].max()),
+                        float(d[:, 0].max()), height_px - float(d[:, 1].min())))
+    placed: list[PlacedLabel] = []
+    keyed: list[tuple[str, str]] = []
+    for (_, kind, label), anchor in zip(screen, anchors, strict=True):
+        colour = BOX_COLOURS[kind]
+        taken = [p.rect for p in placed]
+        rect = place_labels([size_of(label)], [anchor], plot, taken)[0]
+        if rect is None:  # no free position: a numbered marker, its text in the key
+            number = str(len(keyed) + 1)
+            rect = place_labels([size_of(number)], [anchor], plot, taken)[0]
+            keyed.append((f"{number}: {label}" if rect is not None
+                          else f"{number}: {label} (no room to mark it)", colour))
+            if rect is not None:
+                text_at(rect, number, colour)
+                placed.append(PlacedLabel(number, rect, "marker"))
+            continue
+        text_at(rect, label, colour)
+        placed.append(PlacedLabel(label, rect))
+    key: Rect | None = None
+    if keyed:
+        y = legend_rect[3] + 6.0
+        x0 = legend_rect[0]
+        right = x0
+        for text, colour in keyed:
+            t = fig.text(x0 / width_px, 1.0 - y / height_px, text, fontsize=_BEV_FONT,
+                         color=colour, ha="left", va="top")
+            ext = t.get_window_extent(renderer)
+            right = max(right, float(ext.x1))
+            y += float(ext.height) + 2.0
+        key = (x0, legend_rect[3] + 6.0, right, y)
+    png = to_png(fig)
+    return png, FigureLayout((round(width_px), round(height_px)), plot, legend_rect,
+                             tuple(placed), key)
 
 
 def _ring(cx: float, cy: float, r: float) -> NDArrayF64:

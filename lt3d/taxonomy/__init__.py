@@ -3,6 +3,12 @@
 Each taxonomy is a TOML file in ``lt3d/taxonomy/data/`` with its provenance written at the top.
 The hierarchy is one ``parent`` mapping (fine class -> superclass -> root); LCA distances and
 sibling sets are derived from it. Nothing about a class is decided by code.
+
+A taxonomy maps the raw categories of its own dataset family (``dataset``, e.g. ``nuscenes``).
+Another dataset in the same table format uses other raw categories: a *category map* (a TOML
+file of ``kind = "category-map"`` in the same folder, e.g. ``lyft``) maps them to the classes of
+one or more taxonomies, and ``load_taxonomy(name, categories=...)`` gives the taxonomy with that
+raw mapping. The raw-category sets are named by :func:`raw_taxonomies`.
 """
 
 from __future__ import annotations
@@ -19,6 +25,9 @@ from lt3d.errors import UnknownName
 
 TP_ERRORS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 GROUPS = ("Many", "Medium", "Few")
+#: The ``kind`` of a data file: a class taxonomy (the default) or a raw-category map.
+KIND_TAXONOMY = "taxonomy"
+KIND_CATEGORY_MAP = "category-map"
 
 
 @dataclass(frozen=True)
@@ -60,6 +69,8 @@ class Taxonomy:
         group_method: how the groups were obtained (``fixed-lists``, ``train-count-thresholds``,
             ``none``), with ``group_source`` saying where from.
         group_thresholds: (many_min_count, few_max_count) for ``train-count-thresholds``.
+        category_map: the category map that ``mapping``, ``dropped``, ``raw_categories`` and
+            ``dataset`` come from (``None``: the taxonomy file's own).
     """
 
     name: str
@@ -77,6 +88,7 @@ class Taxonomy:
     group_method: str = "none"
     group_source: str = ""
     group_thresholds: tuple[int, int] | None = None
+    category_map: str | None = None
 
     # -- lookups ---------------------------------------------------------------------------
     def _check(self, cls: str) -> ClassInfo:
@@ -250,25 +262,176 @@ def _parse(doc: Mapping[str, Any], origin: str) -> Taxonomy:
     )
 
 
-def available_taxonomies() -> tuple[str, ...]:
-    """Names of the taxonomies shipped with lt3d."""
-    files = resources.files("lt3d.taxonomy").joinpath("data").iterdir()
-    return tuple(sorted(f.name.removesuffix(".toml") for f in files if f.name.endswith(".toml")))
+@dataclass(frozen=True)
+class CategoryMap:
+    """Raw categories of a dataset family mapped to the classes of shipped taxonomies.
+
+    Attributes:
+        name: the map's name, e.g. ``lyft``.
+        version: data version of the file.
+        dataset: the dataset family whose raw categories it maps.
+        table_versions: the table-folder versions of that family (e.g. ``v1.01-train``), by
+            which ingestion chooses the map when none is named.
+        raw_categories: every raw category of the family.
+        mappings: taxonomy name -> (raw category -> class), for mapped raw categories.
+        dropped: taxonomy name -> (raw category -> why it maps to no class).
+    """
+
+    name: str
+    version: int
+    dataset: str
+    table_versions: tuple[str, ...]
+    raw_categories: tuple[str, ...]
+    mappings: Mapping[str, Mapping[str, str]]
+    dropped: Mapping[str, Mapping[str, str]]
+
+
+def _parse_category_map(doc: Mapping[str, Any], origin: str) -> CategoryMap:
+    def get(key: str) -> Any:
+        if key not in doc:
+            raise ValueError(f"{origin}: missing key {key!r}")
+        return doc[key]
+
+    mappings: dict[str, dict[str, str]] = {}
+    dropped: dict[str, dict[str, str]] = {}
+    for tax_name, tdoc in _table(get("taxonomy"), origin, "taxonomy").items():
+        t = _table(tdoc, origin, f"taxonomy.{tax_name}")
+        key = f"taxonomy.{tax_name}"
+        mapping = _table(t.get("mapping"), origin, f"{key}.mapping")
+        drop = _table(t.get("dropped", {}), origin, f"{key}.dropped")
+        mappings[str(tax_name)] = {str(k): str(v) for k, v in mapping.items()}
+        dropped[str(tax_name)] = {str(k): str(v) for k, v in drop.items()}
+    return CategoryMap(
+        name=str(get("name")),
+        version=int(get("version")),
+        dataset=str(get("dataset")),
+        table_versions=_strs(get("table_versions"), origin, "table_versions"),
+        raw_categories=_strs(get("raw_categories"), origin, "raw_categories"),
+        mappings=mappings,
+        dropped=dropped,
+    )
 
 
 @cache
-def load_taxonomy(name: str) -> Taxonomy:
-    """Load a shipped taxonomy by name (``nuscenes-lt3d``, ``nuscenes-detection``, ``av2-lt3d``).
+def _data_file(name: str) -> dict[str, Any]:
+    """The parsed TOML data file ``lt3d/taxonomy/data/<name>.toml`` (read once)."""
+    res = resources.files("lt3d.taxonomy").joinpath("data", f"{name}.toml")
+    return tomllib.loads(res.read_text())
+
+
+def _data_names(kind: str) -> tuple[str, ...]:
+    files = resources.files("lt3d.taxonomy").joinpath("data").iterdir()
+    names = sorted(f.name.removesuffix(".toml") for f in files if f.name.endswith(".toml"))
+    return tuple(n for n in names if _data_file(n).get("kind", KIND_TAXONOMY) == kind)
+
+
+def available_taxonomies() -> tuple[str, ...]:
+    """Names of the taxonomies shipped with lt3d (category maps are not taxonomies)."""
+    return _data_names(KIND_TAXONOMY)
+
+
+def available_category_maps() -> tuple[str, ...]:
+    """Names of the category maps shipped with lt3d (e.g. ``lyft``)."""
+    return _data_names(KIND_CATEGORY_MAP)
+
+
+def raw_taxonomies() -> tuple[str, ...]:
+    """Names of the raw-category sets: each taxonomy's own dataset family and each category map.
+
+    These are the values of ``load_taxonomy(..., categories=NAME)`` (e.g. ``nuscenes``, the
+    raw categories of the nuScenes taxonomies themselves, and ``lyft``).
+    """
+    own = {load_taxonomy(n).dataset for n in available_taxonomies()}
+    return tuple(sorted(own | set(available_category_maps())))
+
+
+@cache
+def load_category_map(name: str) -> CategoryMap:
+    """Load a shipped category map by name (``lyft``).
 
     Raises:
-        UnknownName: no taxonomy of that name.
+        UnknownName: no category map of that name.
+    """
+    if name not in available_category_maps():
+        raise UnknownName(
+            f"unknown category map {name!r}; expected one of {list(available_category_maps())}"
+        )
+    return _parse_category_map(_data_file(name), f"category map file {name}.toml")
+
+
+def category_map_for_version(version: str) -> str | None:
+    """The category map whose dataset family has table folder ``version``, if any.
+
+    ``v1.01-train`` -> ``lyft``; a nuScenes version (``v1.0-mini``) -> ``None`` (the nuScenes
+    taxonomies map its raw categories themselves).
+    """
+    for name in available_category_maps():
+        if version in load_category_map(name).table_versions:
+            return name
+    return None
+
+
+@cache
+def load_taxonomy(name: str, categories: str | None = None) -> Taxonomy:
+    """Load a shipped taxonomy by name (``nuscenes-lt3d``, ``nuscenes-detection``, ``av2-lt3d``).
+
+    Args:
+        name: the taxonomy.
+        categories: whose raw categories it maps (one of :func:`raw_taxonomies`): ``None`` or
+            the taxonomy's own ``dataset`` for its own mapping, or a category map (``lyft``),
+            whose mapping to this taxonomy's classes replaces it. Classes, hierarchy, groups and
+            per-class facts are the taxonomy's in both cases.
+
+    Raises:
+        UnknownName: no taxonomy of that name, no such raw-category set, or a category map
+            that does not map to this taxonomy.
     """
     if name not in available_taxonomies():
-        raise UnknownName(
-            f"unknown taxonomy {name!r}; expected one of {list(available_taxonomies())}"
+        hint = (
+            f" ({name!r} is a category map: name it as categories=)"
+            if name in available_category_maps()
+            else ""
         )
-    res = resources.files("lt3d.taxonomy").joinpath("data", f"{name}.toml")
-    return _parse(tomllib.loads(res.read_text()), f"taxonomy file {name}.toml")
+        raise UnknownName(
+            f"unknown taxonomy {name!r}; expected one of {list(available_taxonomies())}{hint}"
+        )
+    if categories is None:
+        return _parse(_data_file(name), f"taxonomy file {name}.toml")
+    tax = load_taxonomy(name)
+    if categories == tax.dataset:
+        return tax
+    usable = [tax.dataset] + [
+        m for m in available_category_maps() if name in load_category_map(m).mappings
+    ]
+    if categories not in usable:
+        what = (
+            f"no category map maps {categories} raw categories to taxonomy {name!r}"
+            if categories in raw_taxonomies()
+            else f"unknown raw taxonomy {categories!r}"
+        )
+        raise UnknownName(f"{what}; expected one of {usable}")
+    return with_category_map(tax, load_category_map(categories))
+
+
+def with_category_map(tax: Taxonomy, cmap: CategoryMap) -> Taxonomy:
+    """``tax`` with the raw mapping of ``cmap`` (the rest is ``tax``'s own).
+
+    Raises:
+        UnknownName: ``cmap`` does not map to ``tax``.
+    """
+    if tax.name not in cmap.mappings:
+        raise UnknownName(
+            f"category map {cmap.name!r} maps no raw category to taxonomy {tax.name!r}; "
+            f"it maps to {sorted(cmap.mappings)}"
+        )
+    return replace(
+        tax,
+        dataset=cmap.dataset,
+        mapping=dict(cmap.mappings[tax.name]),
+        dropped=dict(cmap.dropped.get(tax.name, {})),
+        raw_categories=cmap.raw_categories,
+        category_map=cmap.name,
+    )
 
 
 def validate(tax: Taxonomy) -> list[str]:
@@ -277,7 +440,9 @@ def validate(tax: Taxonomy) -> list[str]:
     Checks: no duplicate classes or raw categories; eval order is a permutation of the classes;
     every class reaches the root through declared superclasses; class and superclass names are
     disjoint; every raw category is mapped or dropped, exactly once; mappings target known
-    classes; undefined TP errors are known error names; fixed groups cover every class.
+    classes; undefined TP errors are known error names; fixed groups cover every class; every
+    class has a raw category (not required under a category map: another dataset family need
+    not have every class, e.g. Lyft has no trailer).
     """
     problems: list[str] = []
 
@@ -317,10 +482,28 @@ def validate(tax: Taxonomy) -> list[str]:
     if bad:
         problems.append(f"mapping to unknown classes: {bad}")
     unmapped = set(tax.classes) - set(tax.mapping.values())
-    if unmapped:
+    if unmapped and tax.category_map is None:
         problems.append(f"classes no raw category maps to: {sorted(unmapped)}")
     if tax.group_method == "fixed-lists" and set(tax.groups) != set(tax.classes):
         problems.append(f"classes without a group: {sorted(set(tax.classes) - set(tax.groups))}")
+    return problems
+
+
+def validate_category_map(cmap: CategoryMap) -> list[str]:
+    """Consistency problems of a category map (empty when consistent).
+
+    Checks: every taxonomy it maps to exists, and the taxonomy with this map's raw mapping
+    passes :func:`validate` (every raw category mapped or dropped exactly once, known classes).
+    """
+    problems: list[str] = []
+    if not cmap.mappings:
+        problems.append("maps to no taxonomy")
+    for tax_name in sorted(cmap.mappings):
+        if tax_name not in available_taxonomies():
+            problems.append(f"maps to unknown taxonomy {tax_name!r}")
+            continue
+        tax = with_category_map(load_taxonomy(tax_name), cmap)
+        problems += [f"{tax_name}: {p}" for p in validate(tax)]
     return problems
 
 

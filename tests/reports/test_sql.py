@@ -128,6 +128,45 @@ def test_view_columns(report_store: dict[str, Any]) -> None:
                                "group_name", "lca", "dist_th_m", "value"]
 
 
+def test_fusion_provenance_view(report_store: dict[str, Any]) -> None:
+    from lt3d.detections.cache import DetectionCache
+    from lt3d.fusion.provenance import OUTCOMES, PROVENANCE
+
+    store, key = report_store["store"], report_store["keys"]["mmlf"]
+    cols = _columns(store)
+    assert cols["fusion_provenance"] == ["detector_key", "method", "dataset", "split",
+                                         "scene_token", *PROVENANCE.names]
+    assert cols["detection_entries"][-2:] == ["score_domain", "import_format"]
+    stored = DetectionCache(store).open_side(key, "provenance")
+    assert stored is not None and stored.num_rows > 0
+    con = connect(store)
+    try:
+        def one(sql: str, **params: Any) -> Any:
+            return con.sql(sql, params=params or None).fetchall()
+        got = dict(one("select outcome, count(*) from fusion_provenance where detector_key = $k"
+                       " group by all", k=key))
+        assert set(got) <= set(OUTCOMES) and sum(got.values()) == stored.num_rows
+        assert got == {str(v["values"]): v["counts"] for v in
+                       pa.compute.value_counts(stored.column("outcome")).to_pylist()}
+        assert one("select distinct method from fusion_provenance") == [("mmlf",)]
+        # every fused row has its provenance row (same key), none of them suppressed
+        n_fused = one("select count(*) from fused where detector_key = $k", k=key)[0][0]
+        joined = one("select count(*), count(*) filter (where p.outcome = 'suppressed')"
+                     " from fused f join fusion_provenance p using (detector_key, sample_token,"
+                     " detection_index) where f.detector_key = $k", k=key)[0]
+        assert joined == (n_fused, 0) and n_fused > 0
+        # the detections view does not read the provenance files
+        rows = DetectionCache(store).get(key).rows
+        assert one("select count(*) from detections where detector_key = $k", k=key) == [
+            (rows,)]
+        assert one("select count(distinct scene_token) from fusion_provenance") == [
+            (len(DetectionCache(store).get(key).scenes),)]
+        assert one("select score_domain from detection_entries where detector_key = $k",
+                   k=key) == [("[0, 1]",)]
+    finally:
+        con.close()
+
+
 def test_views_of_an_empty_store_have_the_same_columns(
     report_store: dict[str, Any], tmp_path: Path
 ) -> None:

@@ -18,7 +18,12 @@ escapes the dataset root.
 Tolerated, with a warning count in the manifest: dangling prev/next and first/last pointers (as in
 truncated exports; they end the chain), unknown raw categories (kept, with a null class),
 fractional timestamps (rounded to whole microseconds; velocities use the exact values), scenes in
-no split.
+no split (always warned: such a scene cannot be evaluated).
+
+Raw categories map to the class columns (``class_nuscenes_lt3d``, ``class_nuscenes_detection``)
+through a raw taxonomy (:func:`lt3d.taxonomy.raw_taxonomies`): ``nuscenes`` (the taxonomies' own
+mapping) or a category map such as ``lyft``, chosen by the version's table folder
+(:func:`lt3d.taxonomy.category_map_for_version`: ``v1.01-train`` -> ``lyft``) unless named.
 
 Velocities follow nuscenes-devkit 1.2.0 ``NuScenes.box_velocity`` (shared spec metrics.md 1.1): a
 centred difference over the prev/next annotations of the instance (one-sided at the ends), times
@@ -51,7 +56,7 @@ from lt3d.errors import InputError
 from lt3d.io.parquet import read_table, table_writer, write_table
 from lt3d.io.schemas import SCHEMA_VERSION
 from lt3d.io.store import DATASET_TABLES, Store, check_name, file_digest, write_manifest
-from lt3d.taxonomy import load_taxonomy
+from lt3d.taxonomy import category_map_for_version, load_taxonomy
 from lt3d.typing import NDArrayF64, NDArrayI64
 
 log = logging.getLogger(__name__)
@@ -62,6 +67,9 @@ UNIT_QUATERNION_TOL = 1e-3
 KNOWN_VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
 #: The taxonomies whose class is stored per annotation (column ``class_<name with _>``).
 TAXONOMIES = ("nuscenes-lt3d", "nuscenes-detection")
+#: The raw taxonomy of a version no category map claims: the nuScenes categories, mapped by the
+#: taxonomies themselves.
+DEFAULT_RAW_TAXONOMY = "nuscenes"
 
 _V = "VARCHAR"
 _D = "DOUBLE"
@@ -213,6 +221,7 @@ class IngestResult:
     counts: dict[str, int]
     warnings: dict[str, Any] = field(default_factory=dict)
     fingerprint: str = ""
+    raw_taxonomy: str = DEFAULT_RAW_TAXONOMY
 
 
 def _blank_to_null(col: str) -> str:
@@ -534,6 +543,7 @@ def ingest_nuscenes(
     memory_limit: str = "2GB",
     check_files: bool = False,
     sweeps: bool = False,
+    taxonomy: str | None = None,
 ) -> IngestResult:
     """Ingest a nuScenes-format dataset version into the store as ``nuscenes-<version>``.
 
@@ -548,12 +558,16 @@ def ingest_nuscenes(
             multi-sweep LiDAR); by default only key frames are kept and ``sweeps`` is empty.
         check_files: also check that every sensor file exists inside the dataset root
             (metadata-only downloads leave this off; stages that read files check them).
+        taxonomy: the raw taxonomy of the tables' categories (``nuscenes``, ``lyft``; see
+            :func:`lt3d.taxonomy.raw_taxonomies`): how they map to the class columns. Default:
+            the category map of ``version`` (``v1.01-train`` -> ``lyft``), else ``nuscenes``.
 
     Returns:
-        The ingestion result (dataset path, row counts, warnings, fingerprint).
+        The ingestion result (dataset path, row counts, warnings, fingerprint, raw taxonomy).
 
     Raises:
         InputError: bad input, naming the file, the record and the field. Nothing is written.
+        UnknownName: ``taxonomy`` maps no category to one of :data:`TAXONOMIES`.
     """
     dataroot = Path(dataroot)
     if not isinstance(store, Store):
@@ -562,6 +576,7 @@ def ingest_nuscenes(
     table_dir = dataroot / version
     if not table_dir.is_dir():
         raise InputError(f"no table folder {version!r} under the dataset root", file=str(table_dir))
+    raw_taxonomy = resolve_raw_taxonomy(version, taxonomy)
     split_lists = splits if splits is not None else load_splits("nuscenes")
     primary = split_lists.versions.get(version, tuple(split_lists.splits) if splits else ())
     warnings: dict[str, Any] = {}
@@ -572,7 +587,9 @@ def ingest_nuscenes(
         )
         con.execute(f"set threads = {max(1, os.cpu_count() or 1)}")
         try:
-            counts, warnings = _build(con, table_dir, staging, split_lists, primary, sweeps)
+            counts, warnings = _build(
+                con, table_dir, staging, split_lists, primary, sweeps, raw_taxonomy
+            )
         finally:
             con.close()
         shutil.rmtree(staging / ".duckdb_tmp", ignore_errors=True)
@@ -590,6 +607,7 @@ def ingest_nuscenes(
             "schema_version": SCHEMA_VERSION,
             "lt3d_version": lt3d.__version__,
             "taxonomies": list(TAXONOMIES),
+            "raw_taxonomy": raw_taxonomy,
             "splits_provenance": split_lists.provenance,
             "counts": counts,
             "sweeps_ingested": sweeps,
@@ -600,7 +618,39 @@ def ingest_nuscenes(
         write_manifest(staging / "_manifest.json", manifest)
     for key, val in warnings.items():
         log.warning("%s: %s: %s", name, key, val)
-    return IngestResult(name, store.dataset_path(name), counts, warnings, fingerprint)
+    if warnings.get("scenes_without_split"):
+        log.warning("%s", _no_split_hint(name, version, counts, warnings, splits is not None))
+    return IngestResult(
+        name, store.dataset_path(name), counts, warnings, fingerprint, raw_taxonomy
+    )
+
+
+def resolve_raw_taxonomy(version: str, taxonomy: str | None = None) -> str:
+    """The raw taxonomy an ingestion of ``version`` uses (see :func:`ingest_nuscenes`).
+
+    Raises:
+        UnknownName: ``taxonomy`` maps no category to one of :data:`TAXONOMIES`.
+    """
+    name = taxonomy or category_map_for_version(version) or DEFAULT_RAW_TAXONOMY
+    for tax_name in TAXONOMIES:
+        load_taxonomy(tax_name, name)  # raises for a raw taxonomy that does not map to it
+    return name
+
+
+def _no_split_hint(
+    name: str, version: str, counts: Mapping[str, int], warnings: Mapping[str, Any], custom: bool
+) -> str:
+    n, total = int(warnings["scenes_without_split"]), counts.get("scenes", 0)
+    if custom:
+        why = "the --splits lists do not name them"
+    elif version in KNOWN_VERSIONS:
+        why = f"the official {version} split lists do not name them"
+    else:
+        why = f"lt3d has no split lists for version {version!r}"
+    return (
+        f"{name}: {n} of {total} scene(s) in no split ({why}); they cannot be evaluated: give "
+        'their split with --splits FILE.json ({"splits": {"val": [scene names]}})'
+    )
 
 
 def check_sensor_files(dataroot: Path, tables: list[tuple[Path, str]]) -> int:
@@ -667,28 +717,75 @@ def _build(
     split_lists: SplitLists,
     primary: tuple[str, ...],
     sweeps: bool,
+    raw_taxonomy: str = DEFAULT_RAW_TAXONOMY,
 ) -> tuple[dict[str, int], dict[str, Any]]:
+    """Load and validate the tables, then write the dataset's tables into ``out``.
+
+    Returns:
+        The row count of each written table and the tolerated problems (manifest warnings).
+    """
+    r = _load_and_validate(con, table_dir, sweeps)
+    warnings: dict[str, Any] = {}
+    dangling = r.dangling_pointers(sweeps)
+    if dangling:
+        warnings["dangling_pointers"] = dangling
+    frac = _fractional_timestamps(r)
+    if frac:
+        warnings["fractional_timestamps_rounded"] = frac
+    unsplit = _assign_splits(con, r, split_lists, primary)
+    if unsplit:
+        warnings["scenes_without_split"] = unsplit
+
+    counts: dict[str, int] = {}
+    counts["samples"], no_lidar = _write_samples(con, out)
+    if no_lidar:
+        warnings["samples_without_lidar_top_keyframe"] = no_lidar
+    counts["scenes"] = _write_scenes(con, out)
+    # With sweeps, a dangling sample_data pointer is resolved to NULL by a join.
+    counts.update(_write_sensor_tables(
+        con, out, resolve_links=sweeps and any(k.startswith("sample_data.") for k in dangling)
+    ))
+    # The poses are in sensors/sweeps now; free their memory before the annotations.
+    con.execute("drop table keyframe_lidar; drop table sample_data; drop table ego_pose")
+    _write_annotations(con, out, counts, warnings, raw_taxonomy)
+    return counts, warnings
+
+
+def _load_and_validate(con: duckdb.DuckDBPyConnection, table_dir: Path, sweeps: bool) -> _Reader:
+    """Load every table and run every refusing check (per table, then across tables)."""
     r = _Reader(con, table_dir)
     r.load_all(sweeps)  # also runs the per-table checks, table by table as they load
     for child, col, parent in REFERENCES:
         r.check_reference(child, col, parent)
     r.check_attribute_refs()
+    return r
 
-    warnings: dict[str, Any] = {}
-    dangling = r.dangling_pointers(sweeps)
-    if dangling:
-        warnings["dangling_pointers"] = dangling
+
+def _fractional_timestamps(r: _Reader) -> dict[str, int]:
+    """Per table, the number of records whose timestamp is not a whole number of µs."""
     frac = {}
     for table in ("sample", "sample_data"):
         row = r._first(f"select count(*) from {table} where timestamp <> round(timestamp)")
         if row and row[0]:
             frac[table] = int(row[0])
-    if frac:
-        warnings["fractional_timestamps_rounded"] = frac
+    return frac
 
-    # Split membership, by scene name.
-    split_rows = _split_table(split_lists)
-    con.register("split_rows", split_rows)
+
+def _assign_splits(
+    con: duckdb.DuckDBPyConnection,
+    r: _Reader,
+    split_lists: SplitLists,
+    primary: tuple[str, ...],
+) -> int:
+    """Create the table ``scene_split`` (scene -> its primary split and every split it is in).
+
+    Membership is by scene name. ``split`` is the scene's first split in ``primary`` order
+    (NULL when it is in none), ``splits`` every split it is in, in ``split_lists`` order.
+
+    Returns:
+        The number of scenes whose ``split`` is NULL.
+    """
+    con.register("split_rows", _split_table(split_lists))
     prim = pa.table({"split_name": list(primary), "prio": list(range(len(primary)))})
     con.register("primary_splits", prim)
     order = pa.table(
@@ -710,11 +807,17 @@ def _build(
         """
     )
     row = r._first("select count(*) from scene_split where split is null")
-    if row and row[0] and primary:
-        warnings["scenes_without_split"] = int(row[0])
+    return int(row[0]) if row and row[0] else 0
 
-    counts: dict[str, int] = {}
-    # -- samples (with the key-frame LIDAR_TOP pose) ----------------------------------------
+
+def _write_samples(con: duckdb.DuckDBPyConnection, out: Path) -> tuple[int, int]:
+    """Write ``samples.parquet``, each sample with the ego pose of its LIDAR_TOP key frame.
+
+    Leaves the table ``keyframe_lidar`` (sample -> its first LIDAR_TOP key frame) in ``con``.
+
+    Returns:
+        The number of samples, and the number of them without a LIDAR_TOP key frame.
+    """
     con.execute(
         """
         create table keyframe_lidar as
@@ -747,13 +850,12 @@ def _build(
         order by s.rowid
         """
     ).to_arrow_table()
-    no_lidar = samples.column("lidar_token").null_count
-    if no_lidar:
-        warnings["samples_without_lidar_top_keyframe"] = no_lidar
     write_table(samples, out / "samples.parquet", "samples")
-    counts["samples"] = samples.num_rows
+    return int(samples.num_rows), int(samples.column("lidar_token").null_count)
 
-    # -- scenes ---------------------------------------------------------------------------
+
+def _write_scenes(con: duckdb.DuckDBPyConnection, out: Path) -> int:
+    """Write ``scenes.parquet`` (log facts and splits per scene); returns its row count."""
     scenes = con.sql(
         f"""
         select s.token scene_token, s.name scene_name, s.description, s.log_token, l.location,
@@ -768,74 +870,82 @@ def _build(
         """
     ).to_arrow_table()
     write_table(scenes, out / "scenes.parquet", "scenes")
-    counts["scenes"] = scenes.num_rows
+    return int(scenes.num_rows)
 
-    # -- sensors and sweeps (streamed) ----------------------------------------------------
-    resolve = sweeps and any(k.startswith("sample_data.") for k in dangling)
-    if resolve:
+
+def _write_sensor_tables(
+    con: duckdb.DuckDBPyConnection, out: Path, resolve_links: bool
+) -> dict[str, int]:
+    """Stream ``sensors.parquet`` (key frames) and ``sweeps.parquet`` (the other sample_data).
+
+    Args:
+        con: the DuckDB connection holding the loaded tables.
+        out: the staging folder.
+        resolve_links: resolve prev/next by joins (a dangling pointer becomes NULL); otherwise
+            they are resolved already (no dangling pointer) or point to sweeps not ingested.
+
+    Returns:
+        The row count of each table.
+    """
+    if resolve_links:
         links = "p.token prev, n.token next"
         joins = (
             "left join sample_data p on p.token = nullif(sd.prev, '') "
             "left join sample_data n on n.token = nullif(sd.next, '')"
         )
     else:
-        # Resolved already (no dangling pointer), or pointing to sweeps that are not ingested.
         links = "nullif(sd.prev, '') prev, nullif(sd.next, '') next"
         joins = ""
-
-    def write_sensor_tables() -> dict[str, int]:
-        cur = con.cursor()
-        rows: dict[str, int] = {}
-        try:
-            for table, key in (("sensors", "true"), ("sweeps", "false")):
-                reader = cur.sql(
-                    f"""
-                    select sd.token sample_data_token, sd.sample_token, se.channel,
-                           se.modality, sd.is_key_frame,
-                           round(sd.timestamp)::bigint timestamp_us,
-                           sd.filename file_path, sd.fileformat,
-                           nullif(sd.width, 0)::integer width_px,
-                           nullif(sd.height, 0)::integer height_px,
-                           e.translation[1] ego_tx_m, e.translation[2] ego_ty_m,
-                           e.translation[3] ego_tz_m,
-                           e.rotation[1] ego_qw, e.rotation[2] ego_qx, e.rotation[3] ego_qy,
-                           e.rotation[4] ego_qz,
-                           cs.translation[1] sensor_tx_m, cs.translation[2] sensor_ty_m,
-                           cs.translation[3] sensor_tz_m,
-                           cs.rotation[1] sensor_qw, cs.rotation[2] sensor_qx,
-                           cs.rotation[3] sensor_qy, cs.rotation[4] sensor_qz,
-                           case when len(cs.camera_intrinsic) = 3
-                                then flatten(cs.camera_intrinsic) else null end camera_intrinsic,
-                           {links},
-                           sd.ego_pose_token, sd.calibrated_sensor_token
-                    from sample_data sd
-                    join ego_pose e on e.token = sd.ego_pose_token
-                    join calibrated_sensor cs on cs.token = sd.calibrated_sensor_token
-                    join sensor se on se.token = cs.sensor_token
-                    {joins}
-                    where sd.is_key_frame = {key}
-                    order by sd.rowid
-                    """
-                ).to_arrow_reader(batch_size=_BATCH_ROWS)
-                with table_writer(out / f"{table}.parquet", table) as w:
-                    for batch in reader:
-                        w.write(batch)
-                rows[table] = w.rows
-        finally:
-            cur.close()
-        return rows
-
-    counts.update(write_sensor_tables())
-    # The poses are in sensors/sweeps now; free their memory before the annotations.
-    con.execute("drop table keyframe_lidar; drop table sample_data; drop table ego_pose")
-    _write_annotations(con, out, counts, warnings)
-    return counts, warnings
+    cur = con.cursor()
+    rows: dict[str, int] = {}
+    try:
+        for table, key in (("sensors", "true"), ("sweeps", "false")):
+            reader = cur.sql(
+                f"""
+                select sd.token sample_data_token, sd.sample_token, se.channel,
+                       se.modality, sd.is_key_frame,
+                       round(sd.timestamp)::bigint timestamp_us,
+                       sd.filename file_path, sd.fileformat,
+                       nullif(sd.width, 0)::integer width_px,
+                       nullif(sd.height, 0)::integer height_px,
+                       e.translation[1] ego_tx_m, e.translation[2] ego_ty_m,
+                       e.translation[3] ego_tz_m,
+                       e.rotation[1] ego_qw, e.rotation[2] ego_qx, e.rotation[3] ego_qy,
+                       e.rotation[4] ego_qz,
+                       cs.translation[1] sensor_tx_m, cs.translation[2] sensor_ty_m,
+                       cs.translation[3] sensor_tz_m,
+                       cs.rotation[1] sensor_qw, cs.rotation[2] sensor_qx,
+                       cs.rotation[3] sensor_qy, cs.rotation[4] sensor_qz,
+                       case when len(cs.camera_intrinsic) = 3
+                            then flatten(cs.camera_intrinsic) else null end camera_intrinsic,
+                       {links},
+                       sd.ego_pose_token, sd.calibrated_sensor_token
+                from sample_data sd
+                join ego_pose e on e.token = sd.ego_pose_token
+                join calibrated_sensor cs on cs.token = sd.calibrated_sensor_token
+                join sensor se on se.token = cs.sensor_token
+                {joins}
+                where sd.is_key_frame = {key}
+                order by sd.rowid
+                """
+            ).to_arrow_reader(batch_size=_BATCH_ROWS)
+            with table_writer(out / f"{table}.parquet", table) as w:
+                for batch in reader:
+                    w.write(batch)
+            rows[table] = w.rows
+    finally:
+        cur.close()
+    return rows
 
 
 def _write_annotations(
-    con: duckdb.DuckDBPyConnection, out: Path, counts: dict[str, int], warnings: dict[str, Any]
+    con: duckdb.DuckDBPyConnection,
+    out: Path,
+    counts: dict[str, int],
+    warnings: dict[str, Any],
+    raw_taxonomy: str = DEFAULT_RAW_TAXONOMY,
 ) -> None:
-    # -- annotations ----------------------------------------------------------------------
+    """Write ``annotations.parquet`` (boxes, classes, velocities, attributes, visibility)."""
     cur = con.cursor()
     ann = cur.sql(
         """
@@ -862,7 +972,7 @@ def _write_annotations(
     ).to_arrow_table()
     attributes = cur.sql("select token, name from attribute order by rowid").to_arrow_table()
     cur.close()
-    ann, ann_warn = _finish_annotations(ann, attributes)
+    ann, ann_warn = _finish_annotations(ann, attributes, raw_taxonomy)
     warnings.update(ann_warn)
     write_table(ann, out / "annotations.parquet", "annotations")
     counts["annotations"] = ann.num_rows
@@ -902,7 +1012,9 @@ def box_velocity(
     return np.asarray(vel, dtype=np.float64)
 
 
-def _finish_annotations(ann: pa.Table, attributes: pa.Table) -> tuple[pa.Table, dict[str, Any]]:
+def _finish_annotations(
+    ann: pa.Table, attributes: pa.Table, raw_taxonomy: str = DEFAULT_RAW_TAXONOMY
+) -> tuple[pa.Table, dict[str, Any]]:
     warnings: dict[str, Any] = {}
     translation = np.column_stack(
         [ann.column(c).to_numpy() for c in ("tx_m", "ty_m", "tz_m")]
@@ -929,12 +1041,13 @@ def _finish_annotations(ann: pa.Table, attributes: pa.Table) -> tuple[pa.Table, 
     multi = int(np.count_nonzero(offsets > 1))
     if multi:
         warnings["annotations_with_several_attributes"] = multi
-    # Classes under each taxonomy; unknown raw categories keep a null class.
+    # Classes under each taxonomy (raw categories read through the raw taxonomy); unknown raw
+    # categories keep a null class.
     raw = ann.column("raw_category")
     cols: dict[str, pa.Array | pa.ChunkedArray] = {}
     unknown: dict[str, int] = {}
     for tax_name in TAXONOMIES:
-        tax = load_taxonomy(tax_name)
+        tax = load_taxonomy(tax_name, raw_taxonomy)
         keys = pa.array(list(tax.mapping))
         vals = pa.array(list(tax.mapping.values()))
         cols[f"class_{tax_name.replace('-', '_')}"] = pc.take(

@@ -10,8 +10,6 @@ import numpy as np
 import pytest
 
 from lt3d.detections.formats import (
-    _nusc_from_raw,
-    _read_nusc_slow,
     default_categories,
     load_categories,
     load_image_list,
@@ -21,9 +19,10 @@ from lt3d.detections.formats import (
     write_coco,
     write_nusc,
 )
+from lt3d.detections.formats.nusc import from_submission
 from lt3d.detections.tables import Detections2D, Detections3D
 from lt3d.errors import InputError, UnknownName
-from lt3d.metrics.fastjson import read_submission_columns
+from lt3d.io.submission import read_submission
 
 TAX = "nuscenes-lt3d"
 
@@ -56,8 +55,8 @@ def test_nusc_import_maps_fields(tmp_path: Path, world: Any,
 def test_nusc_fast_and_exact_readers_agree(tmp_path: Path, world: Any,
                                            submission: Callable[..., dict[str, Any]]) -> None:
     p = _write(tmp_path / "s.json", submission(per_sample=4))
-    fast = _nusc_from_raw(read_submission_columns(p), world.dataset, "all", TAX, str(p))
-    slow = _nusc_from_raw(_read_nusc_slow(p), world.dataset, "all", TAX, str(p))
+    fast = from_submission(read_submission(p), world.dataset, "all", TAX, str(p))
+    slow = from_submission(read_submission(p, fast=False), world.dataset, "all", TAX, str(p))
     assert fast.equals(slow) and len(fast) == 4 * (len(world.samples) - 1)
 
 
@@ -207,12 +206,17 @@ def _nusc_bad(kind: str, doc: dict[str, Any], world: Any) -> tuple[str, str]:
     if kind == "nan-score":
         res[s0][1]["detection_score"] = float("nan")
         return f"{s0}[1]", "detection_score"
-    if kind == "missing-score":
-        del res[s0][0]["detection_score"]
+    if kind == "list-score":
+        res[s0][0]["detection_score"] = [0.5]
         return f"{s0}[0]", "detection_score"
-    if kind == "string-score":
-        res[s0][0]["detection_score"] = "0.5"
-        return f"{s0}[0]", "detection_score"
+    if kind == "null-velocity":
+        res[s1][1]["velocity"] = [None, 0.5]
+        return f"{s1}[1]", "velocity"
+    if kind == "null-attribute":
+        res[s1][1]["attribute_name"] = None
+        return f"{s1}[1]", "attribute_name"
+    if kind == "duplicate-sample":  # written as a repeated key by the test
+        return s1, "results"
     if kind == "nan-translation":
         res[s1][0]["translation"][2] = float("nan")
         return f"{s1}[0]", "translation"
@@ -225,8 +229,9 @@ def _nusc_bad(kind: str, doc: dict[str, Any], world: Any) -> tuple[str, str]:
     raise AssertionError(kind)
 
 
-NUSC_BAD = ["unknown-sample", "unknown-class", "nan-score", "missing-score", "string-score",
-            "nan-translation", "negative-size", "short-rotation"]
+NUSC_BAD = ["unknown-sample", "unknown-class", "nan-score", "list-score", "null-velocity",
+            "null-attribute", "duplicate-sample", "nan-translation", "negative-size",
+            "short-rotation"]
 
 
 @pytest.mark.parametrize("kind", NUSC_BAD)
@@ -235,10 +240,37 @@ def test_nusc_bad_input(kind: str, tmp_path: Path, world: Any,
     doc = submission()
     record, field = _nusc_bad(kind, doc, world)
     p = _write(tmp_path / "bad.json", doc)
+    if kind == "duplicate-sample":  # json would keep the later list and drop the earlier
+        p.write_text(p.read_text().replace('"results": {', f'"results": {{"{record}": [], ', 1))
     with pytest.raises(InputError) as exc:
         read_nusc(p, world.dataset, "all")
     assert (exc.value.file, exc.value.record, exc.value.field) == (str(p), record, field), exc.value
     assert str(p) in str(exc.value) and record in str(exc.value)
+
+
+def test_nusc_accepted_like_the_devkit(tmp_path: Path, world: Any,
+                                      submission: Callable[..., dict[str, Any]]) -> None:
+    """The rules of lt3d evaluate: a missing score is -1, a numeric string is float()."""
+    doc = submission()
+    s0 = world.samples[0]
+    del doc["results"][s0][0]["detection_score"]
+    doc["results"][s0][1]["detection_score"] = "0.25"
+    del doc["results"][s0][1]["attribute_name"]
+    d = read_nusc(_write(tmp_path / "s.json", doc), world.dataset, "all")
+    rows = [r for r in d.to_arrow().to_pylist() if r["sample_token"] == s0]
+    assert [r["score"] for r in rows] == [-1.0, 0.25]
+    assert rows[1]["attribute_name"] is None
+
+
+def test_nusc_without_meta_refused(tmp_path: Path, world: Any,
+                                   submission: Callable[..., dict[str, Any]]) -> None:
+    """As the devkit (and lt3d evaluate): a submission needs its meta block."""
+    doc = submission()
+    del doc["meta"]
+    p = _write(tmp_path / "s.json", doc)
+    with pytest.raises(InputError, match="no 'meta'") as exc:
+        read_nusc(p, world.dataset, "all")
+    assert (exc.value.file, exc.value.field) == (str(p), "meta")
 
 
 def test_nusc_sample_not_in_split_and_malformed(tmp_path: Path, world: Any,

@@ -303,10 +303,19 @@ def test_mmf_radius_whitelist_and_empty_sample() -> None:
     det = res.detections.to_pylist()
     assert [(d["sample_token"], d["class_name"], d["score"]) for d in det] == [
         ("s0", "truck", 0.5), ("s0", "car", 0.2), ("s1", "adult", 0.5)]
-    assert [d["detection_index"] for d in det] == [0, 1, 0]
+    # each fused box keeps its LiDAR detection_index (not renumbered 0, 1, 0)
+    assert [d["detection_index"] for d in det] == [0, 3, 1]
     prov = res.provenance.to_pylist()
     assert [p["camera_detection_index"] for p in prov] == [0, None, None]
     assert {p["source"] for p in prov} == {"passthrough"}
+    assert {p["outcome"] for p in prov} == {"passthrough"}
+    assert prov[0]["center_dist_m"] == pytest.approx(7.9)  # BEV: the 100 m height ignored
+    assert [p["center_dist_m"] for p in prov[1:]] == [None, None]
+    gone = res.suppressed.to_pylist()
+    assert [(g["sample_token"], g["detection_index"], g["lidar_class_name"]) for g in gone] == [
+        ("s0", 1, "truck"), ("s0", 2, "bus"), ("s1", 0, "truck"), ("s2", 0, "child")]
+    assert {(g["source"], g["outcome"]) for g in gone} == {("suppressed", "suppressed")}
+    assert all(g["camera_detection_index"] is None and g["channel"] is None for g in gone)
     res = fuse("mmf", lid, None, cam3d, None, {"mmf_distance": "3d"})
     assert res.detections.num_rows == 2  # the truck's camera box is 100 m up
     res = fuse("mmf", lid, None, cam3d, None, {"mmf_radius_m": 8.5})

@@ -1,8 +1,10 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import shutil
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -10,8 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from lt3d.data import load_splits
-from lt3d.errors import InputError
+from lt3d.data import SplitLists, load_splits
+from lt3d.errors import InputError, UnknownName
 from lt3d.io.ingest.nuscenes import box_velocity, ingest_nuscenes
 from lt3d.io.store import Store
 
@@ -321,18 +323,47 @@ def test_missing_table(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> Non
 
 
 # -- real data --------------------------------------------------------------------------
-def test_lyft_tables(tmp_path: Path) -> None:
+LYFT = FIXTURES / "lyft_v1.01"
+LYFT_SCENE = "host-a101-lidar0-1240710366399037786-1240710391298976894"
+
+
+def _lyft_raw_counts(table_dir: Path) -> Counter[str]:
+    """Annotations per raw category, from the tables (annotation -> instance -> category)."""
+    raw = {t: json.loads((table_dir / f"{t}.json").read_text())
+           for t in ("sample_annotation", "instance", "category")}
+    cat = {c["token"]: c["name"] for c in raw["category"]}
+    inst = {i["token"]: cat[i["category_token"]] for i in raw["instance"]}
+    return Counter(inst[a["instance_token"]] for a in raw["sample_annotation"])
+
+
+def _class_counts(ann: list[dict[str, Any]], col: str) -> Counter[str | None]:
+    return Counter(a[col] for a in ann)
+
+
+def test_lyft_tables(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """Real, truncated Lyft tables in the nuScenes schema (tests/fixtures/README.md)."""
-    src = FIXTURES / "lyft_v1.01"
-    res = ingest_nuscenes(src, "v1.01-train", tmp_path / "s", sweeps=True)
+    src = LYFT
+    with caplog.at_level(logging.WARNING, logger="lt3d.io.ingest.nuscenes"):
+        res = ingest_nuscenes(src, "v1.01-train", tmp_path / "s", sweeps=True)
     assert res.counts == {"samples": 1, "scenes": 1, "sensors": 10, "sweeps": 0,
                           "annotations": 4}
-    # Truncated export: every chain pointer dangles; Lyft categories are not nuScenes ones.
+    # Truncated export: every chain pointer dangles.
     assert res.warnings["dangling_pointers"]["sample_annotation.prev"] == 4
     assert res.warnings["dangling_pointers"]["sample_data.next"] == 10
-    assert res.warnings["unknown_categories"] == {"car": 4}
     assert res.warnings["fractional_timestamps_rounded"] == {"sample": 1, "sample_data": 3}
+    # The version picks the lyft map: every category is a Lyft one, and the cars have a class.
+    assert res.raw_taxonomy == "lyft" and "unknown_categories" not in res.warnings
+    # lt3d has no Lyft split lists: the scene is in no split, and that is said.
+    assert res.warnings["scenes_without_split"] == 1
+    assert "1 of 1 scene(s) in no split" in caplog.text and "--splits" in caplog.text
     ds = Store(tmp_path / "s").open_dataset(res.name)
+    assert ds.manifest["raw_taxonomy"] == "lyft"
+    assert ds.manifest["warnings"]["scenes_without_split"] == 1
+    ann = ds.read("annotations").to_pylist()
+    assert _lyft_raw_counts(src / "v1.01-train") == Counter({"car": 4})  # the fixture's tables
+    assert _class_counts(ann, "raw_category") == Counter({"car": 4})
+    assert _class_counts(ann, "class_nuscenes_lt3d") == Counter({"car": 4})
+    assert _class_counts(ann, "class_nuscenes_detection") == Counter({"car": 4})
     raw = {t: json.loads((src / "v1.01-train" / f"{t}.json").read_text())
            for t in ("sample_data", "ego_pose", "calibrated_sensor", "sample_annotation")}
     ego = {e["token"]: e for e in raw["ego_pose"]}
@@ -353,6 +384,74 @@ def test_lyft_tables(tmp_path: Path) -> None:
         assert math.isnan(a["vx_m_per_s"])  # neighbours not in the export
     samples = ds.read("samples").to_pylist()
     assert samples[0]["lidar_token"] is not None and samples[0]["split"] is None
+
+
+def test_lyft_every_category_mapped(tmp_path: Path) -> None:
+    """The fixture's 4 instances re-pointed at other real Lyft categories of its table."""
+    src = tmp_path / "lyft"
+    shutil.copytree(LYFT, src)
+    tables = src / "v1.01-train"
+    cats = {c["name"]: c["token"] for c in json.loads((tables / "category.json").read_text())}
+    inst = json.loads((tables / "instance.json").read_text())
+    names = ["pedestrian", "other_vehicle", "animal", "emergency_vehicle"]
+    for i, name in zip(inst, names, strict=True):
+        i["category_token"] = cats[name]
+    (tables / "instance.json").write_text(json.dumps(inst))
+    res = ingest_nuscenes(src, "v1.01-train", tmp_path / "s")
+    assert "unknown_categories" not in res.warnings
+    ann = Store(tmp_path / "s").open_dataset(res.name).read("annotations").to_pylist()
+    raw = _lyft_raw_counts(tables)
+    assert sum(raw.values()) == 4 and set(raw) == set(names)
+    assert _class_counts(ann, "raw_category") == raw
+    # lyft.toml: pedestrian -> adult / pedestrian; emergency_vehicle -> itself / no class;
+    # other_vehicle and animal -> no class.
+    assert _class_counts(ann, "class_nuscenes_lt3d") == Counter(
+        {"adult": raw["pedestrian"], "emergency_vehicle": raw["emergency_vehicle"],
+         None: raw["other_vehicle"] + raw["animal"]})
+    assert _class_counts(ann, "class_nuscenes_detection") == Counter(
+        {"pedestrian": raw["pedestrian"],
+         None: raw["other_vehicle"] + raw["animal"] + raw["emergency_vehicle"]})
+
+
+def test_taxonomy_named(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> None:
+    # Naming nuscenes for Lyft tables reads their categories as nuScenes ones: none is known.
+    res = ingest_nuscenes(LYFT, "v1.01-train", tmp_path / "s", taxonomy="nuscenes")
+    assert res.raw_taxonomy == "nuscenes" and res.warnings["unknown_categories"] == {"car": 4}
+    ann = Store(tmp_path / "s").open_dataset(res.name).read("annotations").to_pylist()
+    assert _class_counts(ann, "class_nuscenes_lt3d") == Counter({None: 4})
+    # And lyft for nuScenes tables reads theirs as Lyft ones.
+    root = _write(tmp_path / "src", nusc_tables())
+    res = ingest_nuscenes(root, "v1.0-mini", tmp_path / "s", name="mini", taxonomy="lyft")
+    assert res.warnings["unknown_categories"] == {
+        "human.pedestrian.adult": 2, "static_object.bicycle_rack": 2, "vehicle.car": 6}
+    with pytest.raises(UnknownName, match="unknown raw taxonomy 'kitti'"):
+        ingest_nuscenes(root, "v1.0-mini", tmp_path / "s2", taxonomy="kitti")
+    with pytest.raises(UnknownName, match="no category map maps av2"):
+        ingest_nuscenes(root, "v1.0-mini", tmp_path / "s2", taxonomy="av2")
+    _assert_store_clean(tmp_path / "s2")
+
+
+def test_scenes_in_no_split_warn(tmp_path: Path, nusc_tables: Callable[[], Tables]) -> None:
+    # A split list naming the Lyft scene (mmdetection3d's Lyft val.txt, as in the fixture).
+    val = (LYFT / "val.txt").read_text().split()
+    assert val == [LYFT_SCENE]
+    splits = SplitLists.from_doc({"splits": {"val": val}})
+    res = ingest_nuscenes(LYFT, "v1.01-train", tmp_path / "s", splits=splits)
+    assert "scenes_without_split" not in res.warnings
+    scene = Store(tmp_path / "s").open_dataset(res.name).read("scenes").to_pylist()[0]
+    assert (scene["scene_name"], scene["split"], scene["splits"]) == (LYFT_SCENE, "val", ["val"])
+    # Lists that miss it: warned as well.
+    other = SplitLists.from_doc({"splits": {"val": ["host-a000"]}})
+    res = ingest_nuscenes(LYFT, "v1.01-train", tmp_path / "s", name="other", splits=other)
+    assert res.warnings["scenes_without_split"] == 1
+    # A nuScenes version whose official lists do not name one of its scenes.
+    tables = nusc_tables()
+    tables["scene"][1]["name"] = "scene-9999"
+    res = ingest_nuscenes(_write(tmp_path / "src", tables), "v1.0-mini", tmp_path / "s")
+    assert res.warnings == {"scenes_without_split": 1}
+    ds = Store(tmp_path / "s").open_dataset(res.name)
+    assert ds.manifest["warnings"] == {"scenes_without_split": 1}
+    assert [s["split"] for s in ds.read("scenes").to_pylist()] == ["mini_train", None]
 
 
 def _quat_to_matrix(q: list[float]) -> np.ndarray:

@@ -3,7 +3,8 @@
 A driver process (a fresh interpreter, so that forking it is safe) runs the benchmark of a tiny
 config in forked children. First one uninterrupted run, tracing every fault point it passes
 (:mod:`lt3d.io.faults`: each write's rename, each folder's commit, each registry commit, each
-synthetic sensor file). Then, from a seeded choice of those points, ``PER_STAGE`` in each stage,
+synthetic sensor file). Then, from a seeded choice of those points, ``PER_STAGE`` in each stage
+(one of each kind the stage has first),
 in the order of the cold run: a run killed with SIGKILL at the first point, a re-run killed at
 the next one, and so on; a re-run that no longer passes its point (its work was already done)
 completes, and the points left start again on a fresh store. Every chain ends with a complete
@@ -66,7 +67,12 @@ DRIVER = textwrap.dedent("""
     targets = []
     for stage in stages:
         cands = [p for p in points if p[1].split(":")[0] == stage]
-        targets += rng.sample(cands, min(per_stage, len(cands)))
+        # one point of each kind the stage has (write, commit, registry, synth), then any
+        picked = [rng.choice([p for p in cands if p[2] == label])
+                  for label in sorted({p[2] for p in cands})][:per_stage]
+        rest = [p for p in cands if p not in picked]
+        picked += rng.sample(rest, min(per_stage - len(picked), len(rest)))
+        targets += picked
     targets.sort(key=lambda p: int(p[0]))
     segments, i = [], 0
     while i < len(targets):

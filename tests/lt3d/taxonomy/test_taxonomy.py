@@ -1,14 +1,26 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from pathlib import Path
 
 import pytest
 
 from lt3d.errors import UnknownName
-from lt3d.taxonomy import available_taxonomies, load_taxonomy, validate
+from lt3d.taxonomy import (
+    available_category_maps,
+    available_taxonomies,
+    category_map_for_version,
+    load_category_map,
+    load_taxonomy,
+    raw_taxonomies,
+    validate,
+    validate_category_map,
+)
 
 NUSC_RAW_23 = 23
+LYFT_TABLES = Path(__file__).parents[2] / "fixtures" / "lyft_v1.01" / "v1.01-train"
 
 
 @pytest.mark.parametrize("name", ["nuscenes-lt3d", "nuscenes-detection", "av2-lt3d"])
@@ -100,3 +112,73 @@ def test_validate_reports_problems() -> None:
     assert "duplicate classes ['car']" in problems
     assert "missing ['vehicle.car']" in problems
     assert "undeclared parent 'vehicles'" in problems
+
+
+# -- category maps: another dataset's raw categories onto these classes -----------------------
+def test_lyft_map_covers_the_real_lyft_categories() -> None:
+    """The map's raw categories are exactly the real Lyft v1.01 category table's names."""
+    cmap = load_category_map("lyft")
+    real = [c["name"] for c in json.loads((LYFT_TABLES / "category.json").read_text())]
+    assert len(real) == 9 and sorted(cmap.raw_categories) == sorted(real)
+    assert cmap.dataset == "lyft" and cmap.table_versions == ("v1.01-train", "v1.01-test")
+    assert sorted(cmap.mappings) == ["nuscenes-detection", "nuscenes-lt3d"]
+    assert validate_category_map(cmap) == []
+    for name in cmap.mappings:  # every raw category is mapped or dropped (with a reason), once
+        tax = load_taxonomy(name, "lyft")
+        assert validate(tax) == []
+        assert sorted([*tax.mapping, *tax.dropped]) == sorted(real)
+        assert all(why for why in tax.dropped.values())
+
+
+def test_lyft_mapping_facts() -> None:
+    lt3d = load_taxonomy("nuscenes-lt3d", "lyft")
+    det = load_taxonomy("nuscenes-detection", categories="lyft")
+    same = ("car", "truck", "bus", "bicycle", "motorcycle")
+    assert all(lt3d.class_of(c) == det.class_of(c) == c for c in same)
+    assert lt3d.class_of("pedestrian") == "adult" and det.class_of("pedestrian") == "pedestrian"
+    assert lt3d.class_of("emergency_vehicle") == "emergency_vehicle"
+    assert det.class_of("emergency_vehicle") is None  # as the official protocol drops them
+    for tax in (lt3d, det):
+        assert tax.class_of("animal") is None and tax.class_of("other_vehicle") is None
+        with pytest.raises(UnknownName, match="unknown raw category"):
+            tax.class_of("vehicle.car")  # a nuScenes name is not a Lyft category
+        assert tax.dataset == "lyft" and tax.category_map == "lyft"
+    # Everything but the raw mapping is the taxonomy's own.
+    own = load_taxonomy("nuscenes-lt3d")
+    assert own.category_map is None and own.dataset == "nuscenes"
+    assert (lt3d.classes, lt3d.eval_order, lt3d.info, lt3d.groups, lt3d.superclasses) == (
+        own.classes, own.eval_order, own.info, own.groups, own.superclasses)
+    assert load_taxonomy("nuscenes-lt3d", "nuscenes") is own
+
+
+def test_category_maps_are_not_taxonomies() -> None:
+    assert "lyft" in available_category_maps() and "lyft" not in available_taxonomies()
+    assert {"nuscenes", "lyft", "av2"} <= set(raw_taxonomies())
+    with pytest.raises(UnknownName, match="'lyft' is a category map"):
+        load_taxonomy("lyft")
+    with pytest.raises(UnknownName, match="maps lyft raw categories to taxonomy 'av2-lt3d'"):
+        load_taxonomy("av2-lt3d", "lyft")
+    with pytest.raises(UnknownName, match=r"unknown raw taxonomy 'kitti'.*\['nuscenes', 'lyft'\]"):
+        load_taxonomy("nuscenes-lt3d", "kitti")
+    with pytest.raises(UnknownName, match="unknown category map"):
+        load_category_map("nuscenes")
+
+
+def test_category_map_chosen_by_version() -> None:
+    assert category_map_for_version("v1.01-train") == "lyft"
+    assert category_map_for_version("v1.01-test") == "lyft"
+    for version in ("v1.0-mini", "v1.0-trainval", "v1.0-test", "v9"):
+        assert category_map_for_version(version) is None
+
+
+def test_validate_category_map_reports_problems() -> None:
+    cmap = load_category_map("lyft")
+    broken = dataclasses.replace(
+        cmap,
+        mappings={**cmap.mappings, "nuscenes-lt3d": {**cmap.mappings["nuscenes-lt3d"],
+                                                      "car": "sedan"}, "kitti": {}},
+        dropped={**cmap.dropped, "kitti": {}},
+    )
+    problems = "\n".join(validate_category_map(broken))
+    assert "unknown taxonomy 'kitti'" in problems
+    assert "nuscenes-lt3d: mapping to unknown classes: {'car': 'sedan'}" in problems
