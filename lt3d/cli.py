@@ -14,7 +14,7 @@ from rich.logging import RichHandler
 from rich.table import Table
 from typer.core import TyperGroup
 
-from lt3d.cliutil import StoreOpt, console, err_console
+from lt3d.cliutil import JsonStrictOpt, StoreOpt, console, err_console, json_text
 from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
 
@@ -215,6 +215,7 @@ def info(
         typer.Option(help="Taxonomy to count classes under: nuscenes-lt3d or nuscenes-detection."),
     ] = "nuscenes-lt3d",
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    json_strict: JsonStrictOpt = False,
 ) -> None:
     """Summarise a dataset: scenes, samples and class counts per group and split."""
     from lt3d.io.store import Store
@@ -226,7 +227,7 @@ def info(
     except LT3DError as exc:
         raise _fail(exc) from None
     if as_json:
-        console.print_json(json.dumps(summary.as_dict()))
+        console.print_json(json_text(summary.as_dict(), strict=json_strict))
         return
     splits = list(summary.splits)
     t = Table(title=f"{ds.name}  (fingerprint {ds.fingerprint[:12]})")
@@ -371,6 +372,7 @@ def evaluate_2d_cmd(
     split: Annotated[str, typer.Option(help="Split to evaluate.")],
     store: StoreOpt = None,
     out: Annotated[Path | None, typer.Option(help="Write the result as JSON here.")] = None,
+    json_strict: JsonStrictOpt = False,
 ) -> None:
     """COCO 2D mAP of camera detections against the projected 3D GT."""
     from lt3d.detections.cache import DetectionCache
@@ -395,7 +397,7 @@ def evaluate_2d_cmd(
     console.print(t)
     console.print(f"mAP {res.map:.4f}  mAP50 {res.map50:.4f}")
     if out is not None:
-        out.write_text(json.dumps(res.as_dict(), indent=2) + "\n")
+        out.write_text(json_text(res.as_dict(), strict=json_strict, indent=2) + "\n")
 
 
 @app.command()

@@ -6,7 +6,6 @@ Errors exit with status 2 and name the file, the record and the field.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
@@ -14,7 +13,7 @@ import typer
 from rich import box
 from rich.table import Table
 
-from lt3d.cliutil import StoreOpt, console
+from lt3d.cliutil import JsonStrictOpt, StoreOpt, console, json_text
 from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
 
@@ -154,6 +153,7 @@ def export_cmd(
 def ls_cmd(
     store: StoreOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    json_strict: JsonStrictOpt = False,
 ) -> None:
     """List the cached detections (and interrupted runs)."""
     from lt3d.detections.cache import DetectionCache
@@ -179,7 +179,8 @@ def ls_cmd(
         for e in entries
     ]
     if as_json:
-        _say(json.dumps({"entries": rows, "interrupted": partial}, indent=2, sort_keys=True))
+        _say(json_text({"entries": rows, "interrupted": partial}, strict=json_strict, indent=2,
+                       sort_keys=True))
         return
     if not rows:
         _say(f"no cached detections in {cache.root}")
@@ -200,6 +201,7 @@ def ls_cmd(
 def show_cmd(
     key: Annotated[str, typer.Argument(help="Entry key (or a unique prefix).")],
     store: StoreOpt = None,
+    json_strict: JsonStrictOpt = False,
 ) -> None:
     """Print an entry's manifest (JSON).
 
@@ -226,7 +228,7 @@ def show_cmd(
                                      "sources": counts("source")}
     except LT3DError as exc:
         raise _fail(exc) from None
-    _say(json.dumps(doc, indent=2, sort_keys=True))
+    _say(json_text(doc, strict=json_strict, indent=2, sort_keys=True))
 
 
 @app.command("rm")

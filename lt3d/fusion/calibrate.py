@@ -52,7 +52,6 @@ from typing import Any
 import pyarrow as pa
 
 import lt3d
-from lt3d.detections.cache import DetectionCache
 from lt3d.errors import InputError
 from lt3d.fusion import api
 from lt3d.fusion.calibration_artifact import (
@@ -71,6 +70,7 @@ from lt3d.fusion.calibration_inputs import (
     class_order,
     group_maps,
     load_inputs,
+    open_entries,
     split_class_counts,
 )
 from lt3d.fusion.calibration_search import Scorer, copy_params, tune_linear, tune_temperature
@@ -153,13 +153,7 @@ def calibrate(
         ds, lidar_entry, cam_entry = inputs.dataset, inputs.lidar_entry, inputs.camera_entry
         eval_preset = inputs.preset
     else:  # the manifests only, until the key is known not to be cached
-        ds = st.open_dataset(dataset)
-        cache = DetectionCache(st)
-        lidar_entry = cache.get(lidar_key)
-        if lidar_entry.table != "detections_3d":
-            raise InputError(f"expected LiDAR 3D detections, got {lidar_entry.table}",
-                             record=lidar_key, field="lidar")
-        cam_entry = cache.get(camera_key) if camera_key else None
+        ds, _, lidar_entry, cam_entry = open_entries(st, dataset, lidar_key, camera_key)
         eval_preset = load_eval_preset("lt3d")
     if cam_entry is None or cam_entry.table != "detections_2d":
         raise InputError("expected a 2D detections entry to calibrate with", record=camera_key,

@@ -83,6 +83,23 @@ def fuse_tables(
                 params).detections
 
 
+def open_entries(st: Store, dataset: str, lidar_key: str, camera_key: str | None
+                 ) -> tuple[Dataset, DetectionCache, CacheEntry, CacheEntry | None]:
+    """The dataset, the cache and the LiDAR (3D) and camera entries, from their manifests.
+
+    Raises:
+        InputError: the LiDAR entry does not hold 3D detections.
+    """
+    ds = st.open_dataset(dataset)
+    cache = DetectionCache(st)
+    lidar_entry = cache.get(lidar_key)
+    if lidar_entry.table != "detections_3d":
+        raise InputError(f"expected LiDAR 3D detections, got {lidar_entry.table}",
+                         record=lidar_key, field="lidar")
+    cam_entry = cache.get(camera_key) if camera_key else None
+    return ds, cache, lidar_entry, cam_entry
+
+
 def load_inputs(
     dataset: str,
     split: str,
@@ -98,13 +115,7 @@ def load_inputs(
         InputError: the LiDAR entry does not hold 3D detections.
     """
     st = store if isinstance(store, Store) else Store(store)
-    ds = st.open_dataset(dataset)
-    cache = DetectionCache(st)
-    lidar_entry = cache.get(lidar_key)
-    if lidar_entry.table != "detections_3d":
-        raise InputError(f"expected LiDAR 3D detections, got {lidar_entry.table}",
-                         record=lidar_key, field="lidar")
-    cam_entry = cache.get(camera_key) if camera_key else None
+    ds, cache, lidar_entry, cam_entry = open_entries(st, dataset, lidar_key, camera_key)
     sensors = ds.read("sensors")
     sensors = sensors.filter(pc.field("modality") == "camera")
     p = load_eval_preset(preset)

@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 import typer
 
-from lt3d.cliutil import StoreOpt, console
+from lt3d.cliutil import JsonStrictOpt, StoreOpt, console, json_text
 from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
 
@@ -92,6 +92,7 @@ def ablate(
     ] = None,
     store: StoreOpt = None,
     out: Annotated[Path | None, typer.Option(help="Write the rows as JSON here.")] = None,
+    json_strict: JsonStrictOpt = False,
 ) -> None:
     """The ablation of each fusion step, then the camera detector x matching grid.
 
@@ -114,4 +115,5 @@ def ablate(
     console.print(format_grid(cells), soft_wrap=True, highlight=False)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps([r.as_dict() for r in rows], indent=2) + "\n")
+        out.write_text(json_text([r.as_dict() for r in rows], strict=json_strict, indent=2)
+                       + "\n")

@@ -159,25 +159,38 @@ def _first_failures(
     for c in range(bad.shape[0]):
         bad[c] = -1
     for i in range(score.shape[0]):
-        if not np.isfinite(score[i]) and bad[0] < 0:
-            bad[0] = i
-        if not (np.isfinite(xyz[i, 0]) and np.isfinite(xyz[i, 1]) and np.isfinite(xyz[i, 2])):
-            if bad[1] < 0:
-                bad[1] = i
-        w, ln, h = wlh[i, 0], wlh[i, 1], wlh[i, 2]
-        if not (np.isfinite(w) and np.isfinite(ln) and np.isfinite(h)) and bad[2] < 0:
-            bad[2] = i
-        if (w <= 0 or ln <= 0 or h <= 0) and bad[3] < 0:
-            bad[3] = i
-        q0, q1, q2, q3 = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
-        if not (np.isfinite(q0) and np.isfinite(q1) and np.isfinite(q2) and np.isfinite(q3)):
-            if bad[4] < 0:
-                bad[4] = i
-        # The norm the devkit computes is 0 iff the sum of squares is (every term 0 or tiny).
-        if q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3 == 0 and bad[5] < 0:
-            bad[5] = i
-        if (np.isinf(vel[i, 0]) or np.isinf(vel[i, 1])) and bad[6] < 0:
-            bad[6] = i
+        box_failures(i, score, xyz, wlh, quat, vel, bad)
+
+
+@njit(cache=True, nogil=True)
+def box_failures(
+    i: int, score: NDArrayF64, xyz: NDArrayF64, wlh: NDArrayF64, quat: NDArrayF64,
+    vel: NDArrayF64, bad: NDArrayI64,
+) -> None:  # pragma: no cover - compiled
+    """Record box ``i`` in ``bad[check]`` for each value check it fails first (compiled).
+
+    Checks, in order: score finite, translation finite, size finite, size positive, rotation
+    finite, rotation of non-zero norm, velocity not infinite (NaN allowed, as the devkit does).
+    """
+    if not np.isfinite(score[i]) and bad[0] < 0:
+        bad[0] = i
+    if not (np.isfinite(xyz[i, 0]) and np.isfinite(xyz[i, 1]) and np.isfinite(xyz[i, 2])):
+        if bad[1] < 0:
+            bad[1] = i
+    w, ln, h = wlh[i, 0], wlh[i, 1], wlh[i, 2]
+    if not (np.isfinite(w) and np.isfinite(ln) and np.isfinite(h)) and bad[2] < 0:
+        bad[2] = i
+    if (w <= 0 or ln <= 0 or h <= 0) and bad[3] < 0:
+        bad[3] = i
+    q0, q1, q2, q3 = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
+    if not (np.isfinite(q0) and np.isfinite(q1) and np.isfinite(q2) and np.isfinite(q3)):
+        if bad[4] < 0:
+            bad[4] = i
+    # The norm the devkit computes is 0 iff the sum of squares is (every term 0 or tiny).
+    if q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3 == 0 and bad[5] < 0:
+        bad[5] = i
+    if (np.isinf(vel[i, 0]) or np.isinf(vel[i, 1])) and bad[6] < 0:
+        bad[6] = i
 
 
 def failed_value_checks(

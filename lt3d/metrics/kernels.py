@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from lt3d.io.submission import box_failures
 from lt3d.typing import NDArrayF64, NDArrayI64
 
 #: The prediction checks of :func:`check_predictions`, in the order they are reported.
@@ -59,28 +60,10 @@ def _check(
     for c in range(bad.shape[0]):
         bad[c] = -1
     for i in range(n):
-        if not np.isfinite(score[i]) and bad[0] < 0:
-            bad[0] = i
-        x, y, z = xyz[i, 0], xyz[i, 1], xyz[i, 2]
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)) and bad[1] < 0:
-            bad[1] = i
-        w, ln, h = wlh[i, 0], wlh[i, 1], wlh[i, 2]
-        if not (np.isfinite(w) and np.isfinite(ln) and np.isfinite(h)) and bad[2] < 0:
-            bad[2] = i
-        if (w <= 0 or ln <= 0 or h <= 0) and bad[3] < 0:
-            bad[3] = i
-        q0, q1, q2, q3 = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
-        if not (np.isfinite(q0) and np.isfinite(q1) and np.isfinite(q2) and np.isfinite(q3)):
-            if bad[4] < 0:
-                bad[4] = i
-        # A sum of squares is 0 iff every term is 0 (or underflows), in any order.
-        if q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3 == 0 and bad[5] < 0:
-            bad[5] = i
-        if (np.isinf(vel[i, 0]) or np.isinf(vel[i, 1])) and bad[6] < 0:
-            bad[6] = i
+        box_failures(i, score, xyz, wlh, quat, vel, bad)
         s = sample[i]
-        dx = x - ego_xyz[s, 0]
-        dy = y - ego_xyz[s, 1]
+        dx = xyz[i, 0] - ego_xyz[s, 0]
+        dy = xyz[i, 1] - ego_xyz[s, 1]
         ego[i] = np.sqrt(dx * dx + dy * dy)
 
 

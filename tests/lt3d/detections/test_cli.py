@@ -103,3 +103,29 @@ def test_ls_and_rm_interrupted_run(cli: typer.Typer, tmp_path: Path, world: Any,
     assert f"interrupted run {key}: 1 scene(s) staged" in res.stdout
     res = runner.invoke(cli, ["detections", "rm", key, "--store", str(store.root)])
     assert res.exit_code == 0 and cache.partial_keys() == {}
+
+
+def test_show_and_ls_json_strict_write_null_for_nan(cli: typer.Typer, tmp_path: Path,
+                                                     world: Any,
+                                                     make_3d: Callable[..., Any]) -> None:
+    import pyarrow.compute as pc
+
+    from lt3d.detections.cache import DetectionCache, DetectorSpec
+
+    store = world.copy_into(tmp_path / "store").root
+    dets = make_3d()
+    entry = DetectionCache(store).run(
+        DetectorSpec("nanny", "1"), world.dataset, "all",
+        lambda s: dets.subset(pc.equal(dets.scene_token, s).to_numpy(zero_copy_only=False)),
+        notes={"calibration_error": float("nan")})
+
+    plain = runner.invoke(cli, ["detections", "show", entry.key, "--store", str(store)])
+    assert plain.exit_code == 0 and '"calibration_error": NaN' in plain.stdout, plain.output
+    strict = runner.invoke(cli, ["detections", "show", entry.key, "--store", str(store),
+                                 "--json-strict"])
+    assert strict.exit_code == 0, strict.output
+    doc = json.loads(strict.stdout, parse_constant=lambda c: pytest.fail(f"bare {c}"))
+    assert doc["notes"]["calibration_error"] is None
+    listed = runner.invoke(cli, ["detections", "ls", "--store", str(store), "--json",
+                                 "--json-strict"])
+    assert listed.exit_code == 0 and "NaN" not in listed.stdout, listed.output
