@@ -27,6 +27,8 @@ it yet):
   (suppressed rows have no fused row). Fused entries made before provenance was stored have no
   rows here;
 * ``evaluations``: one row per ``<store>/evaluations/<key>/`` (from ``metrics_summary.json``);
+* ``evaluation_class_ranges``: per evaluation and class, the preset's evaluation range (``cfg.
+  class_range``: the GT and predictions beyond it were filtered out);
 * ``eval_detections``, ``eval_gt``, ``eval_details`` and ``breakdown_confusion``,
   ``breakdown_distance``, ``breakdown_visibility``, ``breakdown_superclass``: the evaluation
   tables, ``evaluation_key`` first, union over every evaluation;
@@ -94,7 +96,8 @@ EVAL_TABLES = {
 }
 VIEWS = (
     "samples", "sensors", "annotations", "detection_entries", "detections", "detections_2d",
-    "fused", "fusion_provenance", "evaluations", *EVAL_TABLES, "runs", "run_stages",
+    "fused", "fusion_provenance", "evaluations", "evaluation_class_ranges", *EVAL_TABLES,
+    "runs", "run_stages",
     "run_methods", "metrics", "calibration_params", "taxonomy",
 )
 #: The score domains an entry may declare, and the one of a manifest that declares none (those
@@ -139,6 +142,11 @@ _ENTRY_SCHEMA = pa.schema([
     ("created_at", pa.string()),
     ("score_domain", pa.string()),
     ("import_format", pa.string()),
+])
+_CLASS_RANGE_SCHEMA = pa.schema([
+    ("evaluation_key", pa.string()),
+    ("class_name", pa.string()),
+    ("range_m", pa.float64()),
 ])
 _EVALUATION_SCHEMA = pa.schema([
     ("evaluation_key", pa.string()),
@@ -395,6 +403,7 @@ def _float(v: Any) -> float | None:
 def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store,
                           reads: set[str], scope: Scope | None = None) -> None:
     rows = []
+    ranges = []
     folders = []
     for folder in _visible(store.root / "evaluations", scope):
         summary = _read_json(folder / "metrics_summary.json")
@@ -402,6 +411,11 @@ def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store,
             continue
         folders.append(folder)
         cfg = summary.get("cfg") or {}
+        class_range = cfg.get("class_range")
+        if not isinstance(class_range, dict):
+            class_range = {}
+        ranges += [{"evaluation_key": folder.name, "class_name": str(c), "range_m": _float(r)}
+                   for c, r in sorted(class_range.items())]
         preset = summary.get("preset") or {}
         ds = summary.get("dataset") or {}
         version = preset.get("version")
@@ -420,6 +434,8 @@ def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store,
             "nd_score": _float(summary.get("nd_score")),
         })
     _load_table(con, "evaluations", pa.Table.from_pylist(rows, schema=_EVALUATION_SCHEMA))
+    _load_table(con, "evaluation_class_ranges",
+                pa.Table.from_pylist(ranges, schema=_CLASS_RANGE_SCHEMA))
     extra = pa.schema([("evaluation_key", pa.string())])
     for view, table in EVAL_TABLES.items():
         files = [

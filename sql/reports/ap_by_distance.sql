@@ -1,6 +1,8 @@
 -- ap_by_distance: per-class AP (LCA 0, mean over the four matching thresholds) in each
--- ego-distance bin [bin_lo_m, bin_hi_m): 0-10, 10-20, 20-30 m and all distances (0-inf), for one
--- method of one run, computed from the evaluation's per-box tables.
+-- ego-distance bin [bin_lo_m, bin_hi_m): 10 m bins up to the class's evaluation range (the last
+-- ends at the range: 0-10 ... 40-50 m for a car at 50 m, 20-30 m last for a barrier at 30 m, as
+-- lt3d.metrics.breakdowns.distance_bins) and all distances (0-inf), for one method of one run,
+-- computed from the evaluation's per-box tables.
 -- In a bin, the GT are the eval_gt rows whose ego_dist_m lies in it, the predictions the
 -- eval_detections rows whose ego_dist_m lies in it, and a prediction is a TP at a threshold iff
 -- the evaluation matched it there (LCA 0) to a GT of the same bin. The matching is the full
@@ -24,13 +26,24 @@ evaluation as (
     inner join run_method as m on e.evaluation_key = m.evaluation_key
 ),
 
+class_ranges as (
+    select r.class_name, r.range_m
+    from evaluation_class_ranges as r
+    inner join run_method as m on r.evaluation_key = m.evaluation_key
+),
+
+-- per class: [10 k, min(10 (k + 1), range)) while 10 k < range, and [0, inf)
 bins as (
-    select * from (values
-        (0.0::double, 10.0::double),
-        (10.0::double, 20.0::double),
-        (20.0::double, 30.0::double),
-        (0.0::double, 'infinity'::double)
-    ) as b (bin_lo_m, bin_hi_m)
+    select
+        r.class_name,
+        (10 * g.k)::double as bin_lo_m,
+        least(10.0 * (g.k + 1), r.range_m)::double as bin_hi_m
+    from class_ranges as r
+    cross join range(1000) as g (k)
+    where 10.0 * g.k < r.range_m
+    union all
+    select class_name, 0.0::double as bin_lo_m, 'infinity'::double as bin_hi_m
+    from class_ranges
 ),
 
 thresholds as (
@@ -54,7 +67,9 @@ pred_boxes as (
 gt as (
     select b.bin_lo_m, b.bin_hi_m, g.class_name, count(*) as num_gt
     from gt_boxes as g
-    inner join bins as b on g.ego_dist_m >= b.bin_lo_m and g.ego_dist_m < b.bin_hi_m
+    inner join bins as b
+        on g.class_name = b.class_name and g.ego_dist_m >= b.bin_lo_m
+        and g.ego_dist_m < b.bin_hi_m
     group by b.bin_lo_m, b.bin_hi_m, g.class_name
 ),
 
@@ -73,7 +88,9 @@ predictions as (
             when 4 then p.gt_token_4_0m
         end as gt_token
     from pred_boxes as p
-    inner join bins as b on p.ego_dist_m >= b.bin_lo_m and p.ego_dist_m < b.bin_hi_m
+    inner join bins as b
+        on p.class_name = b.class_name and p.ego_dist_m >= b.bin_lo_m
+        and p.ego_dist_m < b.bin_hi_m
     cross join thresholds as t
 ),
 

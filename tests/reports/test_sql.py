@@ -424,8 +424,19 @@ def test_ap_by_distance(report_store: dict[str, Any]) -> None:
     summary = report_store["summaries"][ev_key]
     got = _rows(run_sql(store, _sql("ap_by_distance"),
                         {"run_id": run_id, "method": "mmlf", "preset": "lt3d"}))
+    ranges = summary["cfg"]["class_range"]
+    for r in got:  # 10 m bins within the class's range (the last ends at it), and 0-inf
+        rng = ranges[r["class_name"]]
+        assert (r["bin_hi_m"] == math.inf and r["bin_lo_m"] == 0.0) or (
+            r["bin_lo_m"] % 10 == 0 and r["bin_lo_m"] < rng
+            and r["bin_hi_m"] == min(r["bin_lo_m"] + 10, rng)), r
     bins = {(r["bin_lo_m"], r["bin_hi_m"]) for r in got}
-    assert bins == {(0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (0.0, math.inf)}
+    assert {(30.0, 40.0), (40.0, 50.0)} <= bins  # beyond the old 30 m limit
+    python = {(r["bin_lo_m"], r["bin_hi_m"], r["class_name"]): r["num_gt"] for r in
+              pq.read_table(store / "evaluations" / ev_key / "breakdown_distance.parquet"
+                            ).to_pylist() if r["num_gt"] > 0}
+    assert python.items() <= {(r["bin_lo_m"], r["bin_hi_m"], r["class_name"]): r["num_gt"]
+                              for r in got}.items()  # the same bins as the Python breakdown
     worst = 0.0
     for r in got:
         if r["bin_hi_m"] == math.inf:  # every box: the evaluation's own per-class mean AP
