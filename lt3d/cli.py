@@ -1,4 +1,10 @@
-"""The ``lt3d`` command line. Each command calls one library function; logging is set up here."""
+"""The ``lt3d`` command line. Each command calls one library function; logging is set up here.
+
+Start-up is kept light: this module and the command modules it mounts import only typer, rich
+and the standard library at module level; each command imports the library code it runs (and
+with it numpy, pyarrow, numba, scipy, DuckDB ...) inside its function
+(``tests/test_lazy_imports.py``).
+"""
 
 from __future__ import annotations
 
@@ -10,7 +16,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.logging import RichHandler
 from rich.table import Table
 from typer.core import TyperGroup
 
@@ -97,6 +102,8 @@ _mount_pipeline()
 
 def configure_environment() -> None:
     """The one place where process-wide settings are made (logging now; Prefect later)."""
+    from rich.logging import RichHandler
+
     level = os.environ.get("LT3D_LOG_LEVEL", "INFO").upper()
     logging.basicConfig(
         level=level,

@@ -1,4 +1,10 @@
-"""Process-wide settings, made in one place: logging levels and the Prefect environment.
+"""Process-wide settings, made in one place: logging levels, numba's cache, Prefect's environment.
+
+:func:`configure_numba_cache` points numba's on-disk cache of the ``@njit(cache=True)`` kernels
+at a user cache folder (:func:`numba_cache_dir`) instead of ``__pycache__`` next to the package,
+which a read-only install cannot write. numba reads ``NUMBA_CACHE_DIR`` when it is imported, so
+``import lt3d`` (``lt3d/__init__.py``) applies it before any lt3d module imports numba; a
+``NUMBA_CACHE_DIR`` already set wins.
 
 :func:`prefect_environment` gives the variables that keep Prefect 3 offline and quiet (no
 telemetry, no account, a temporary local server when none is configured, with a start-up
@@ -71,6 +77,42 @@ def configure_prefect(store_root: str | Path | None = None) -> None:
     """
     apply_environment(prefect_environment(store_root))
     Path(os.environ["PREFECT_HOME"]).mkdir(parents=True, exist_ok=True)
+
+
+def numba_cache_dir(env: Mapping[str, str] | None = None) -> Path:
+    """Where numba caches lt3d's compiled kernels.
+
+    ``$LT3D_CACHE_DIR/numba``, else ``$XDG_CACHE_HOME/lt3d/numba``, else
+    ``~/.cache/lt3d/numba`` (an empty variable counts as unset, as the XDG spec says).
+    """
+    env = os.environ if env is None else env
+    if env.get("LT3D_CACHE_DIR"):
+        return Path(env["LT3D_CACHE_DIR"]).expanduser() / "numba"
+    if env.get("XDG_CACHE_HOME"):
+        return Path(env["XDG_CACHE_HOME"]).expanduser() / "lt3d" / "numba"
+    return Path.home() / ".cache" / "lt3d" / "numba"
+
+
+def configure_numba_cache() -> None:
+    """Set ``NUMBA_CACHE_DIR`` to :func:`numba_cache_dir` unless it is already set.
+
+    Called by ``import lt3d``, before numba is imported. Should numba already be imported (and
+    with no cache folder of its own), its config is set too: a kernel module imported after
+    this caches there. The folder is created by numba on the first compilation; where it cannot
+    be, numba falls back to its own locations.
+    """
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    try:
+        path = str(numba_cache_dir())
+    except RuntimeError:  # no home folder to expand "~" in: leave numba's default
+        return
+    os.environ["NUMBA_CACHE_DIR"] = path
+    import sys
+
+    config = sys.modules.get("numba.core.config")
+    if config is not None and not getattr(config, "CACHE_DIR", ""):
+        setattr(config, "CACHE_DIR", path)  # noqa: B010 - a module's attribute, set at runtime
 
 
 def configure_logging(level: str | None = None) -> None:

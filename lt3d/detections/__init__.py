@@ -6,10 +6,19 @@
   dataset fingerprint and split; resumable, atomic.
 * :mod:`lt3d.detections.stage`: import a file into the cache, export an entry.
 * :mod:`lt3d.detections.cli`: the ``lt3d detections`` sub-commands.
+
+The names below are imported on first use (PEP 562), so that importing the package (or a
+light submodule of it, such as a ``cli`` module) does not load the compiled kernels.
 """
 
-from lt3d.detections.cache import CacheEntry, DetectionCache, DetectorSpec
-from lt3d.detections.tables import Detections2D, Detections3D, DetectionValueError
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from lt3d.detections.cache import CacheEntry, DetectionCache, DetectorSpec
+    from lt3d.detections.tables import Detections2D, Detections3D, DetectionValueError
 
 __all__ = [
     "CacheEntry",
@@ -19,3 +28,25 @@ __all__ = [
     "Detections3D",
     "DetectorSpec",
 ]
+
+_HOME = {
+    "CacheEntry": "lt3d.detections.cache",
+    "DetectionCache": "lt3d.detections.cache",
+    "DetectionValueError": "lt3d.detections.tables",
+    "Detections2D": "lt3d.detections.tables",
+    "Detections3D": "lt3d.detections.tables",
+    "DetectorSpec": "lt3d.detections.cache",
+}
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOME.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(home), name)
+    globals()[name] = value  # the next lookup is a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -14,15 +14,17 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from lt3d.cliutil import StoreOpt, console, err_console
 from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
+
+if TYPE_CHECKING:
+    from rich.progress import Progress
 
 app = typer.Typer(help="Benchmark runs.", no_args_is_help=True, pretty_exceptions_enable=False)
 runs_app = typer.Typer(help="The run registry: list, show and compare benchmark runs.",
@@ -86,6 +88,8 @@ def stage_table(stages: list[dict[str, Any]], title: str) -> Table:
 @contextmanager
 def _progress(total: int) -> Iterator[Progress]:
     """A progress bar over the plan's steps, fed by the run's stage records."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     from lt3d.pipeline import benchmark as bm
     from lt3d.pipeline import stages
 

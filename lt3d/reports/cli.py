@@ -5,15 +5,17 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import pyarrow as pa
 import typer
 from rich.table import Table
 
 from lt3d.cliutil import StoreOpt, console
 from lt3d.cliutil import fail as _fail
 from lt3d.errors import LT3DError
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 app = typer.Typer(help="Reports over the store.", no_args_is_help=True,
                   pretty_exceptions_enable=False)
@@ -33,6 +35,8 @@ def _cell(value: Any) -> str:
 
 def print_table(table: pa.Table, title: str | None = None, max_rows: int | None = None) -> None:
     """Print an Arrow table with rich (at most ``max_rows`` rows, then a count of the rest)."""
+    import pyarrow as pa
+
     t = Table(title=title)
     for name in table.column_names:
         numeric = pa.types.is_integer(table.schema.field(name).type) or pa.types.is_floating(
@@ -52,6 +56,7 @@ def write_result(table: pa.Table, out: Path) -> None:
     Raises:
         LT3DError: an unknown suffix or a failed write.
     """
+    import pyarrow as pa
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
 
