@@ -55,10 +55,8 @@ import hashlib
 import importlib
 import json
 import logging
-import os
 import re
 import shutil
-import uuid
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -88,6 +86,7 @@ from lt3d.io.store import (
     Store,
     commit_dir,
     file_digest,
+    remove_dir,
     write_bytes_atomic,
     write_manifest,
 )
@@ -414,9 +413,7 @@ class DetectionCache:
         if not final.exists():
             return
         log.warning("detections %s: %s", key, why)
-        trash = self.root / f".trash-{key}-{uuid.uuid4().hex[:8]}"
-        os.replace(final, trash)
-        shutil.rmtree(trash, ignore_errors=True)
+        remove_dir(final)
 
     def _run_locked(self, spec: DetectorSpec, dataset: Dataset, split: str,
                     compute_scene: ComputeScene, inputs: dict[str, Any], key: str, final: Path,
@@ -664,10 +661,7 @@ class DetectionCache:
             return key
         key = self.resolve(key)
         with self.store.lock("detections", key):
-            if (self.root / key).exists():
-                trash = self.root / f".trash-{key}-{uuid.uuid4().hex[:8]}"
-                os.replace(self.root / key, trash)
-                shutil.rmtree(trash, ignore_errors=True)
+            remove_dir(self.root / key)
             staging = self.root / f"{key}{_PARTIAL}"
             if staging.exists():
                 shutil.rmtree(staging, ignore_errors=True)

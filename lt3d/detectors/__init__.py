@@ -9,8 +9,9 @@ light submodule of it, such as a ``cli`` module) does not load the compiled kern
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from lt3d._lazy import lazy_exports
 
 if TYPE_CHECKING:
     from lt3d.detectors.registry import DETECTORS, RegisteredDetector, get_detector
@@ -24,14 +25,4 @@ _HOME = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    home = _HOME.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(home), name)
-    globals()[name] = value  # the next lookup is a plain attribute
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_exports(__name__, _HOME, __all__)

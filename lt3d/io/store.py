@@ -208,6 +208,19 @@ def commit_dir(staging: Path, final: Path) -> None:
     shutil.rmtree(trash, ignore_errors=True)
 
 
+def remove_dir(path: Path) -> None:
+    """Delete a committed folder as one step for readers: moved aside (a rename), then removed.
+
+    The aside name, ``.trash-<name>-<hex>``, is debris that ``lt3d gc`` finds if the removal is
+    interrupted. Nothing happens when ``path`` does not exist.
+    """
+    if not path.exists():
+        return
+    trash = path.with_name(f".trash-{path.name}-{uuid.uuid4().hex[:8]}")
+    os.replace(path, trash)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
 def staging_path(final: Path) -> Path:
     """A fresh staging folder name beside ``final`` (hidden: readers skip dot names).
 

@@ -292,21 +292,8 @@ def _read_exact(path: Path) -> SubmissionArrays:
             _read_box(box, f"{token}[{i}]", token, origin, vals[row], ints[row], names)
             ints[row, 2] = k
             row += 1
-    return SubmissionArrays(
-        meta=_plain(doc["meta"]),
-        sample_keys=list(results),
-        box_sample=ints[:, 2],
-        xyz=vals[:, 0:3],
-        wlh=vals[:, 3:6],
-        quat=vals[:, 6:10],
-        vel=vals[:, 10:12],
-        score=vals[:, 12],
-        name=ints[:, 0],
-        attr=ints[:, 1],
-        names=list(names),
-        has_meta=True,
-        nulls=0,
-    )
+    return SubmissionArrays.from_rows(_plain(doc["meta"]), list(results), vals, ints,
+                                      list(names), has_meta=True, nulls=0)
 
 
 def _read_box(box: Any, where: str, token: str, origin: str, vals: NDArrayF64, ints: Any,

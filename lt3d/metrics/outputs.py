@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,7 @@ import pyarrow as pa
 from lt3d.errors import InputError
 from lt3d.io.parquet import write_table
 from lt3d.io.schemas import EVAL_THRESHOLDS, threshold_suffix
-from lt3d.io.store import staged_dir
+from lt3d.io.store import staged_dir, write_manifest
 from lt3d.metrics import breakdowns as bd
 from lt3d.metrics.arith import norm2_array
 from lt3d.metrics.evaluate import EvalResult, tp_errors
@@ -156,7 +157,8 @@ def check_output_dir(out_dir: str | Path) -> Path:
 
 
 def write_evaluation(
-    res: EvalResult, split: SplitGT, out_dir: str | Path, breakdowns: tuple[str, ...] = ()
+    res: EvalResult, split: SplitGT, out_dir: str | Path, breakdowns: tuple[str, ...] = (),
+    manifest: Mapping[str, Any] | None = None,
 ) -> dict[str, Path]:
     """Write every output into ``out_dir`` at once: all files appear only if all were written.
 
@@ -165,6 +167,8 @@ def write_evaluation(
     files, none of an earlier one. ``out_dir`` must pass :func:`check_output_dir`.
 
     ``breakdowns`` adds ``breakdown_<name>.parquet`` for each of :data:`BREAKDOWNS` named.
+    ``manifest`` (the pipeline's record of the evaluation) is written last as
+    ``_manifest.json``, with ``files``: the output files' names, in the same commit.
     """
     out = check_output_dir(out_dir)
     for name in breakdowns:
@@ -188,4 +192,6 @@ def write_evaluation(
             }[name]()
             write_table(table, tmp / f"breakdown_{name}.parquet", f"breakdown_{name}")
             names.append(f"breakdown_{name}.parquet")
+        if manifest is not None:
+            write_manifest(tmp / "_manifest.json", {**manifest, "files": sorted(names)})
     return {name: out / name for name in names}

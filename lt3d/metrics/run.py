@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import pyarrow as pa
 
@@ -26,6 +28,7 @@ def run_evaluate(
     out_dir: str | Path | None = None,
     store: Store | str | Path | None = None,
     breakdowns: tuple[str, ...] = (),
+    manifest: Mapping[str, Any] | None = None,
 ) -> EvalResult:
     """Evaluate a submission JSON (or a cached detections key); write outputs to ``out_dir``.
 
@@ -33,7 +36,8 @@ def run_evaluate(
     (the GT comes from the ingested store, so it is not re-parsed).
 
     ``out_dir`` is replaced as a whole by the outputs (:func:`~lt3d.metrics.outputs.
-    write_evaluation`): it must be absent, empty or an earlier evaluation's output.
+    write_evaluation`): it must be absent, empty or an earlier evaluation's output; ``manifest``
+    is committed with them as ``_manifest.json``.
 
     When the split's GT has no box of the evaluated classes (or the filters keep none), the
     metrics say nothing: that is logged as a warning and listed under the summary's
@@ -75,5 +79,5 @@ def run_evaluate(
     if warnings:
         res.summary["warnings"] = warnings
     if out_dir is not None:
-        write_evaluation(res, gt, out_dir, breakdowns)
+        write_evaluation(res, gt, out_dir, breakdowns, manifest)
     return res

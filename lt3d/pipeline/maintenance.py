@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from lt3d.io.integrity import verify
 from lt3d.io.locks import is_locked, remove_free_locks
-from lt3d.io.store import Store
+from lt3d.io.store import Store, remove_dir
 
 #: Folders of committed artifact folders -> the lock kind of their keys.
 FOLDER_KINDS = {"datasets": "dataset", "sources": "dataset", "detections": "detections",
@@ -210,12 +209,7 @@ def collect(store: Store, *, unreferenced_too: bool = False, dry_run: bool = Fal
 
 def _remove(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
-        trash = path.with_name(f".trash-{path.name}-gc")
-        try:
-            path.rename(trash)
-        except OSError:
-            trash = path
-        shutil.rmtree(trash, ignore_errors=True)
+        remove_dir(path)
     else:
         path.unlink(missing_ok=True)
         if path.suffix == ".json" and path.parent.name == "ablation":

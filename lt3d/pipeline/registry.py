@@ -16,7 +16,7 @@ import secrets
 import subprocess
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import resources
@@ -148,18 +148,14 @@ class Registry:
         """
         from lt3d.io.locks import key_lock
 
-        try:
-            lock = key_lock(self.store.root, "registry", REGISTRY_FILE, shared=shared)
-            lock.__enter__()
-        except LT3DError:
-            if not shared:
-                raise
+        with ExitStack() as stack:
+            try:
+                stack.enter_context(key_lock(self.store.root, "registry", REGISTRY_FILE,
+                                             shared=shared))
+            except LT3DError:
+                if not shared:
+                    raise
             yield
-            return
-        try:
-            yield
-        finally:
-            lock.__exit__(None, None, None)
 
     @contextmanager
     def write(self) -> Iterator[duckdb.DuckDBPyConnection]:

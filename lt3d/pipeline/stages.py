@@ -36,7 +36,7 @@ from lt3d.detections.cache import DetectionCache, canonical_json
 from lt3d.errors import InputError, LT3DError
 from lt3d.io import faults
 from lt3d.io.schemas import SCHEMA_VERSION
-from lt3d.io.store import Store, staged_dir, write_json_atomic, write_manifest
+from lt3d.io.store import Store, remove_dir, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -525,16 +525,13 @@ def evaluate(step: Step, upstream: Upstream, store: Store) -> StageResult:
         with store.lock("evaluation", key):
             if force or not _intact(final, "_manifest.json"):
                 status = "computed"
-                with staged_dir(final) as partial:
-                    res = run_evaluate(det.key, ds.name, str(p["split"]), preset.name, partial,
-                                       store, breakdowns)
-                    write_manifest(partial / "_manifest.json", {
-                        "key": key, "inputs": inputs, "method": p["method"],
-                        "lt3d_version": lt3d.__version__, "schema_version": SCHEMA_VERSION,
-                        "files": sorted(f.name for f in partial.iterdir()
-                                        if not f.name.startswith(".")),
-                    })
-                    del res
+                if final.exists() and not (final / "metrics_summary.json").is_file():
+                    remove_dir(final)  # damaged beyond what replacing an evaluation allows
+                run_evaluate(det.key, ds.name, str(p["split"]), preset.name, final, store,
+                             breakdowns, manifest={
+                                 "key": key, "inputs": inputs, "method": p["method"],
+                                 "lt3d_version": lt3d.__version__,
+                                 "schema_version": SCHEMA_VERSION})
     summary = json.loads((final / "metrics_summary.json").read_text())
     return _result(step, store, p, key, status, t0, inputs, {
         "path": str(final), "method": p["method"], "preset": preset.name,

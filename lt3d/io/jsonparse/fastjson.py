@@ -847,6 +847,19 @@ class SubmissionArrays:
     def __len__(self) -> int:
         return int(self.score.shape[0])
 
+    @classmethod
+    def from_rows(cls, meta: Any, sample_keys: list[str], vals: NDArrayF64, ints: NDArrayI32,
+                  names: list[str], *, has_meta: bool, nulls: int) -> SubmissionArrays:
+        """The arrays as views of the readers' row layout.
+
+        ``vals`` (N, 13): translation, size, rotation, velocity, score; ``ints`` (N, 3): name
+        index, attribute index, sample index.
+        """
+        return cls(meta=meta, sample_keys=sample_keys, box_sample=ints[:, 2], xyz=vals[:, 0:3],
+                   wlh=vals[:, 3:6], quat=vals[:, 6:10], vel=vals[:, 10:12], score=vals[:, 12],
+                   name=ints[:, 0], attr=ints[:, 1], names=names, has_meta=has_meta,
+                   nulls=nulls)
+
 
 def _grown(a: np.ndarray, used: int) -> np.ndarray:
     out = np.empty((a.shape[0] * 2, *a.shape[1:]), dtype=a.dtype)
@@ -964,19 +977,8 @@ def _read_arrays(path: Path) -> tuple[SubmissionArrays, bool]:
         mm.close()
     vals = vals[:nb]
     ints = ints[:nb]
-    arrays = SubmissionArrays(
-        meta=meta,
-        sample_keys=sample_keys,
-        box_sample=ints[:, 2],
-        xyz=vals[:, 0:3],
-        wlh=vals[:, 3:6],
-        quat=vals[:, 6:10],
-        vel=vals[:, 10:12],
-        score=vals[:, 12],
-        name=ints[:, 0],
-        attr=ints[:, 1],
-        names=name_list,
-        has_meta=bool(st[_META0] >= 0),
+    arrays = SubmissionArrays.from_rows(
+        meta, sample_keys, vals, ints, name_list, has_meta=bool(st[_META0] >= 0),
         nulls=int(st[_NNULL]),
     )
     return arrays, bool(st[_NRES] > 0)
