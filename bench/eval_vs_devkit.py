@@ -11,9 +11,13 @@ For each scale (default 602 and 6019 val samples, 300 predictions per sample) th
    "load to metrics" time, as in shared spec metrics.md section 4;
 4. runs lt3d (read the submission JSON, compute all metrics) with the ``nuscenes`` and the
    ``lt3d`` preset, each in a fresh process, ``--repeats`` times;
+5. runs the whole command a user runs, ``lt3d evaluate SUBMISSION --dataset --split val
+   --preset P --out DIR``, timed from process start to exit, ``--repeats`` times, with the work
+   time it prints; and the same with ``--per-box`` (the per-box tables written too);
 
-and prints both times, the ratios and the peak memory of each process, plus the parity of the
-two mAP/NDS values. Usage::
+and prints both times, the ratios (devkit load-to-metrics over lt3d's read-to-metrics, and over
+lt3d's whole command), the whole command over its own printed work time, the peak memory of
+each process, plus the parity of the two mAP/NDS values. Usage::
 
     bash bench/refenv.sh && .venv/bin/python bench/eval_vs_devkit.py [--scales 602,6019]
 """
@@ -23,6 +27,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -63,12 +69,15 @@ from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.detection.evaluate import DetectionEval
 nusc = NuScenes(version="v1.0-trainval", dataroot=sys.argv[1], verbose=False)
 t1 = time.perf_counter()
+c1 = time.process_time()
 ev = DetectionEval(nusc, config=config_factory("detection_cvpr_2019"), result_path=sys.argv[2],
                    eval_set="val", output_dir=sys.argv[3], verbose=False)
 metrics, _ = ev.evaluate()
 t2 = time.perf_counter()
+c2 = time.process_time()
 s = metrics.serialize()
 print(json.dumps({"nuscenes_load_s": t1 - t0, "load_to_metrics_s": t2 - t1,
+                  "load_to_metrics_cpu_s": c2 - c1,
                   "mean_ap": s["mean_ap"], "nd_score": s["nd_score"]}))
 """
 
@@ -76,12 +85,43 @@ LT3D_SCRIPT = r"""
 import json, sys, time
 t0 = time.perf_counter()
 from lt3d.metrics.run import run_evaluate
+import lt3d.metrics.evaluate, lt3d.metrics.inputs  # the kernels' modules: numba started
 t1 = time.perf_counter()
 res = run_evaluate(sys.argv[1], sys.argv[2], "val", sys.argv[3], None, sys.argv[4])
 t2 = time.perf_counter()
 print(json.dumps({"import_s": t1 - t0, "read_to_metrics_s": t2 - t1,
                   "mean_ap": res.summary["mean_ap"], "nd_score": res.summary["nd_score"]}))
 """
+
+
+def run_command(cmd: list[str]) -> tuple[str, float, float]:
+    """Run a command; return its stdout, wall seconds (process start to exit), peak RSS MiB."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    out = proc.stdout.read() if proc.stdout else ""
+    err = proc.stderr.read() if proc.stderr else ""
+    if status != 0:
+        raise SystemExit(f"{cmd[0]} failed ({status}):\n{err[-3000:]}")
+    return out, wall, usage.ru_maxrss / 1024.0
+
+
+def run_cli(sub: Path, name: str, preset: str, store: Path,
+            *extra: str) -> tuple[float, float, float]:
+    """``lt3d evaluate`` as a user runs it: (wall s, printed work s, peak RSS MiB)."""
+    out_dir = CACHE / f"eval-out-{os.getpid()}"
+    shutil.rmtree(out_dir, ignore_errors=True)
+    try:
+        out, wall, mem = run_command([str(REPO / ".venv" / "bin" / "lt3d"), "evaluate", str(sub),
+                                      "--dataset", name, "--split", "val", "--preset", preset,
+                                      "--out", str(out_dir), "--store", str(store), *extra])
+    finally:
+        shutil.rmtree(out_dir, ignore_errors=True)
+    work = re.search(r"NDS [0-9.]+\s+\(([0-9.]+) s\)", out)
+    if work is None:
+        raise SystemExit(f"lt3d evaluate printed no work time:\n{out}")
+    return wall, float(work.group(1)), mem
 
 
 def run_measured(cmd: list[str]) -> tuple[dict[str, float], float, float]:
@@ -95,7 +135,9 @@ def run_measured(cmd: list[str]) -> tuple[dict[str, float], float, float]:
     if status != 0:
         raise SystemExit(f"{cmd[0]} failed ({status}):\n{err[-3000:]}")
     line = [ln for ln in out.splitlines() if ln.startswith("{")][-1]
-    return json.loads(line), wall, usage.ru_maxrss / 1024.0
+    res = json.loads(line)
+    res["cpu_s"] = usage.ru_utime + usage.ru_stime  # the process's CPU time (all threads)
+    return res, wall, usage.ru_maxrss / 1024.0
 
 
 def tables_for(scenes: int) -> Path:
@@ -214,15 +256,29 @@ def main() -> None:
             row[f"lt3d_{preset}_peak_mib"] = max(mems)
             row[f"lt3d_{preset}_map"] = res["mean_ap"]
             row[f"lt3d_{preset}_nds"] = res["nd_score"]
+            for label, extra in (("cli", ()), ("cli_perbox", ("--per-box",))):
+                cli = [run_cli(subs[preset], name, preset, store, *extra)
+                       for _ in range(args.repeats)]
+                row[f"lt3d_{preset}_{label}_s"] = statistics.median(c[0] for c in cli)
+                row[f"lt3d_{preset}_{label}_work_s"] = statistics.median(c[1] for c in cli)
+                row[f"lt3d_{preset}_{label}_over_work"] = statistics.median(c[0] / c[1]
+                                                                            for c in cli)
+                row[f"lt3d_{preset}_{label}_peak_mib"] = max(c[2] for c in cli)
+                row[f"lt3d_{preset}_{label}_runs"] = [[round(x, 3) for x in c] for c in cli]
         if not args.skip_devkit:
             with tempfile.TemporaryDirectory() as tmp:
                 res, wall, mem = run_measured([str(DEVKIT_PY), "-c", DEVKIT_SCRIPT, str(root),
                                                str(sub), tmp])
             row.update({"devkit_load_to_metrics_s": res["load_to_metrics_s"],
                         "devkit_nuscenes_load_s": res["nuscenes_load_s"],
+                        "devkit_load_to_metrics_cpu_s": res["load_to_metrics_cpu_s"],
+                        "devkit_process_s": wall, "devkit_process_cpu_s": res["cpu_s"],
                         "devkit_peak_mib": mem, "devkit_map": res["mean_ap"],
                         "devkit_nds": res["nd_score"]})
             row["ratio_nuscenes"] = res["load_to_metrics_s"] / row["lt3d_nuscenes_s"]  # type: ignore[operator]
+            for label in ("cli", "cli_perbox"):
+                row[f"ratio_nuscenes_{label}"] = (
+                    res["load_to_metrics_s"] / row[f"lt3d_nuscenes_{label}_s"])  # type: ignore[operator]
             row["parity_map"] = abs(res["mean_ap"] - row["lt3d_nuscenes_map"])  # type: ignore[operator]
             row["parity_nds"] = abs(res["nd_score"] - row["lt3d_nuscenes_nds"])  # type: ignore[operator]
         row["lt3d_over_nuscenes"] = row["lt3d_lt3d_s"] / row["lt3d_nuscenes_s"]  # type: ignore[operator]
@@ -237,6 +293,20 @@ def main() -> None:
               f" | {r['lt3d_lt3d_s']:.2f} s | {r['lt3d_over_nuscenes']:.2f}"
               f" | {r.get('devkit_peak_mib', 0):.0f} / {r['lt3d_nuscenes_peak_mib']:.0f}"
               f" | {r.get('parity_map', float('nan')):.1e} |")
+    print("\nThe whole command, `lt3d evaluate ... --out DIR [--per-box]` (process start to "
+          "exit; the printed work time in parentheses):\n")
+    print("| val samples | command | devkit load-to-metrics | lt3d evaluate nuscenes | ratio "
+          "| wall / work | lt3d evaluate lt3d | wall / work |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        for label, what in (("cli", "default"), ("cli_perbox", "--per-box")):
+            print(f"| {r['val_samples']} | {what} | {r.get('devkit_load_to_metrics_s', 0):.1f} s"
+                  f" | {r[f'lt3d_nuscenes_{label}_s']:.2f} s"
+                  f" ({r[f'lt3d_nuscenes_{label}_work_s']:.2f} s)"
+                  f" | {r.get(f'ratio_nuscenes_{label}', 0):.0f}x"
+                  f" | {r[f'lt3d_nuscenes_{label}_over_work']:.2f}"
+                  f" | {r[f'lt3d_lt3d_{label}_s']:.2f} s ({r[f'lt3d_lt3d_{label}_work_s']:.2f} s)"
+                  f" | {r[f'lt3d_lt3d_{label}_over_work']:.2f} |")
     if args.json_out:
         args.json_out.write_text(json.dumps(rows, indent=1))
 

@@ -10,9 +10,9 @@ measures each of these in a fresh subprocess, ``--repeats`` times, alternating:
 - lt3d: ``.venv/bin/lt3d ingest nuscenes DATAROOT --version v1.0-trainval --store TMP`` into a
   fresh temporary store (JSON -> validated Parquet, with velocities and taxonomy classes).
 
-Wall time and peak RSS (``ru_maxrss`` of the child from ``os.wait4``) are reported as medians,
-with the ratios devkit/lt3d time and lt3d/devkit memory. The target is at least 5x faster and at
-most a third of the devkit's memory.
+Wall time and peak RSS (``ru_maxrss`` of the child from ``os.wait4``) are reported per run and as
+medians, with the ratios devkit/lt3d time and lt3d/devkit memory. The target (issue 15) is at
+least 10x faster and at most a quarter of the devkit's memory.
 
     .venv/bin/python bench/ingest_vs_devkit.py [--repeats 3] [--json-out bench/results.json]
 """
@@ -40,8 +40,8 @@ DEVKIT_PY = HERE / ".venv-devkit" / "bin" / "python"
 LT3D_BIN = REPO / ".venv" / "bin" / "lt3d"
 CACHE = HERE / ".cache"
 GEN = HERE / "gen_trainval_tables.py"
-TIME_TARGET = 5.0
-MEM_TARGET = 1.0 / 3.0
+TIME_TARGET = 10.0
+MEM_TARGET = 1.0 / 4.0
 
 
 @dataclass
@@ -188,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {t:<20}{n:>12,} rows {stats['bytes'][t] / 1e6:>10.1f} MB")
         print(f"  {'total':<20}{'':>17}{sum(stats['bytes'].values()) / 1e6:>10.1f} MB")
     warm_page_cache(table_dir)
+    load_start = os.getloadavg()
+    print(f"load average before: {load_start[0]:.2f} (1 min), {os.cpu_count()} CPUs", flush=True)
 
     runs: dict[str, list[Run]] = {t: [] for t in tools}
     logdir = Path(tempfile.mkdtemp(prefix="lt3d-bench-logs-"))
@@ -225,11 +227,14 @@ def main(argv: list[str] | None = None) -> int:
     if failed:
         return 1
 
+    load_end = os.getloadavg()
+    print(f"load average after: {load_end[0]:.2f} (1 min)")
     result: dict[str, Any] = {
         "machine": {
             "python": platform.python_version(),
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
+            "loadavg_1min_before_after": [load_start[0], load_end[0]],
         },
         "dataroot": str(dataroot),
         "version": args.version,
@@ -265,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(
             f"memory (lt3d / devkit peak RSS):    {mem_ratio:.3f} "
-            f"(target <= 1/3: {'met' if mem_ratio <= MEM_TARGET else 'NOT met'})"
+            f"(target <= 1/{1 / MEM_TARGET:.0f}: {'met' if mem_ratio <= MEM_TARGET else 'NOT met'})"
         )
     print(
         "note: the devkit figure is NuScenes() as a whole: interpreter start, imports (cv2, "

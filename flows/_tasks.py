@@ -12,6 +12,7 @@ from prefect.futures import wait
 from prefect.utilities.annotations import unmapped
 
 from lt3d.io.store import Store
+from lt3d.pipeline.benchmark import scene_batches, scenes_per_task
 from lt3d.pipeline.stages import SCENE_STAGES, StageResult, Step, run_step
 
 Results = Mapping[str, StageResult]
@@ -34,16 +35,29 @@ def scenes_task(step: Step, upstream: Results, store: str) -> list[str]:
     return SCENE_STAGES[step.stage][0](step, upstream, Store(store))
 
 
-@task(name="scene", cache_policy=NO_CACHE, retries=1, task_run_name="{step.slot}: {scene}")
-def scene_task(step: Step, upstream: Results, scene: str, store: str) -> str:
-    """Compute one scene of a fanned-out step into its staging area (retried once: I/O)."""
-    return SCENE_STAGES[step.stage][1](step, upstream, scene, Store(store))
+@task(name="scenes-batch", cache_policy=NO_CACHE, retries=1,
+      task_run_name="{step.slot}: {label}")
+def scene_task(step: Step, upstream: Results, scenes: list[str], store: str, label: str = ""
+               ) -> list[str]:
+    """Compute a batch of scenes of a fanned-out step into its staging area, in order.
+
+    Retried once (I/O); a retry skips the scenes already staged.
+    """
+    one = SCENE_STAGES[step.stage][1]
+    st = Store(store)
+    return [one(step, upstream, scene, st) for scene in scenes]
 
 
 def run_steps(
-    steps: Sequence[Step], upstream: Results, store: str, fan_out: bool = False
+    steps: Sequence[Step], upstream: Results, store: str, fan_out: bool = False,
+    workers: int = 1, per_task: int = 0,
 ) -> dict[str, StageResult]:
-    """Run a stage's steps as tasks on the flow's task runner; scenes fan out if asked."""
+    """Run a stage's steps as tasks on the flow's task runner; scenes fan out if asked.
+
+    Fanned-out scenes go in batches (:func:`lt3d.pipeline.benchmark.scenes_per_task`: about
+    four tasks per worker, or ``per_task`` scenes each): one task per scene would spend more
+    on task runs than on many scenes' work.
+    """
     done: dict[str, StageResult] = {}
     for step in steps:
         t0 = time.perf_counter()
@@ -52,7 +66,10 @@ def run_steps(
         if fan_out and step.stage in SCENE_STAGES:
             scenes = scenes_task(step, up, store)
             if scenes:
-                futures = scene_task.map(unmapped(step), unmapped(up), scenes, unmapped(store))
+                batches = scene_batches(scenes, scenes_per_task(len(scenes), workers, per_task))
+                labels = [b[0] if len(b) == 1 else f"{b[0]} +{len(b) - 1}" for b in batches]
+                futures = scene_task.map(unmapped(step), unmapped(up), batches, unmapped(store),
+                                         labels)
                 wait(futures)
                 for f in futures:
                     f.result()

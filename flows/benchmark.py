@@ -50,6 +50,8 @@ def benchmark_flow(
     dask_address: str | None = None,
     run_id: str | None = None,
     force: list[str] | None = None,
+    workers: int = 1,
+    scenes_per_task: int = 0,
 ) -> str:
     """Run a benchmark config (a shipped name or a TOML path); return the run id.
 
@@ -57,6 +59,8 @@ def benchmark_flow(
     the config as it was when served. ``dask_address`` fans ingestion, detection and fusion out
     per scene on that Dask scheduler (the workers must share the store's file system).
     ``force`` names stages or steps to recompute even when stored (``lt3d benchmark --force``).
+    ``workers`` (the Dask workers) and ``scenes_per_task`` size the fanned-out tasks' batches of
+    scenes (:func:`lt3d.pipeline.benchmark.scenes_per_task`).
     """
     logger = get_run_logger()
     cfg = parse_config(config_text, config) if config_text else load_config(config)
@@ -67,7 +71,10 @@ def benchmark_flow(
             sub = STAGE_FLOWS[stage]
             if stage in FANNED_OUT and dask_address:
                 sub = sub.with_options(task_runner=task_runner(dask_address))
-            done = sub(steps, dict(run.results), store, fan_out=bool(dask_address))
+                done = sub(steps, dict(run.results), store, fan_out=True, workers=workers,
+                           per_task=scenes_per_task)
+            else:
+                done = sub(steps, dict(run.results), store, fan_out=False)
             for step in steps:
                 run.record(done[step.slot])
             run.check(stage)

@@ -12,7 +12,12 @@ from lt3d.pipeline.stages import StageResult, Step
 
 @flow(name="fuse", validate_parameters=False)
 def fuse_flow(
-    steps: Sequence[Step], upstream: Results, store: str, fan_out: bool = False
+    steps: Sequence[Step], upstream: Results, store: str, fan_out: bool = False,
+    workers: int = 1, per_task: int = 0,
 ) -> dict[str, StageResult]:
-    """Run the fuse steps; ``fan_out`` maps per-scene work onto the task runner."""
-    return run_steps(steps, upstream, store, fan_out=fan_out)
+    """Run the fuse steps; ``fan_out`` maps per-scene work onto the task runner.
+
+    Scenes go in batches sized from ``workers`` and ``per_task`` (``flows._tasks.run_steps``).
+    """
+    return run_steps(steps, upstream, store, fan_out=fan_out, workers=workers,
+                     per_task=per_task)

@@ -53,6 +53,74 @@ app = typer.Typer(
 )
 ingest_app = typer.Typer(help="Ingest a dataset into the store.", no_args_is_help=True)
 app.add_typer(ingest_app, name="ingest")
+export_app = typer.Typer(help="Export a dataset and its detections (MCAP for Foxglove).",
+                         no_args_is_help=True)
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("mcap")
+def export_mcap_cmd(
+    out: Annotated[Path, typer.Option(help="A .mcap file (one scene) or a folder (one "
+                                           "<scene>.mcap per scene).")],
+    dataset: Annotated[str | None, typer.Option(help="Dataset name (default: the run's).")] = None,
+    split: Annotated[str | None, typer.Option(
+        help="Split to export (default: the run's evaluated split).")] = None,
+    detections: Annotated[list[str] | None, typer.Option(
+        "--detections", help="Detection cache key (or unique prefix), 3D or 2D; repeatable.")
+    ] = None,
+    run: Annotated[str | None, typer.Option(
+        help="A benchmark run (id, prefix, latest): add its detection and fused sets.")] = None,
+    scene: Annotated[list[str] | None, typer.Option(
+        "--scene", help="Only this scene of the split (by name); repeatable.")] = None,
+    min_score: Annotated[float, typer.Option(
+        help="Leave out detections scored below this.")] = 0.0,
+    store: StoreOpt = None,
+) -> None:
+    """Write a split's sensor data, GT and detections as MCAP, to open in Foxglove.
+
+    Foxglove schemas in the layout of Foxglove's nuScenes converter (which `lt3d ingest mcap`
+    reads), plus the ego pose at every capture time, the record tokens and detection topics.
+    """
+    import time
+
+    from lt3d.io.store import Store
+    from lt3d.mcap.export import export_mcap, run_keys, run_selection
+
+    try:
+        st = Store(store)
+        keys = list(detections or [])
+        if run is not None:
+            sel = run_selection(st, run)
+            dataset, split = dataset or sel.dataset, split or sel.split
+        if dataset is None or split is None:
+            raise LT3DError("expected --dataset and --split (or a --run that records them)")
+        ds = st.open_dataset(dataset)
+        if run is not None:
+            keys = list(detections or []) + run_keys(st, sel, ds, split)
+        t0 = time.perf_counter()
+        res = export_mcap(ds, split, out, detections=keys, scenes=scene, store=st,
+                          min_score=min_score,
+                          on_scene=lambda name: err_console.print(f"  {name}", highlight=False))
+        secs = time.perf_counter() - t0
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    mb = res.bytes / 1e6
+    console.print(f"exported {len(res.files)} scene(s) of {ds.name}/{split} to {res.out}: "
+                  f"{res.messages} messages, {mb:.1f} MB in {secs:.1f} s "
+                  f"({mb / max(secs, 1e-9):.0f} MB/s)", highlight=False)
+    for key, n in res.detections.items():
+        console.print(f"detections {key}: {n} boxes", highlight=False)
+    if res.metadata_only:
+        console.print(f"metadata-only dataset (no sensor file under {ds.dataroot}): poses, "
+                      "calibration, boxes and detections exported, no point clouds or images",
+                      highlight=False)
+    elif res.missing_files:
+        console.print(f"{res.missing_files} of {res.sensor_files} sensor files missing under "
+                      f"{ds.dataroot}: their point clouds / images were left out", highlight=False)
+    for why, n in res.skipped.items():
+        console.print(f"not carried: {n} {why} record(s) (transforms only)", highlight=False)
+    for note in res.notes:
+        console.print(note, highlight=False)
 
 
 def _mount_detections() -> None:
@@ -98,6 +166,16 @@ def _mount_pipeline() -> None:
 _mount_pipeline()
 
 
+def _mount_mcap() -> None:
+    from lt3d.mcap import cli as mcap_cli
+
+    ingest_app.command("mcap")(mcap_cli.ingest_mcap_cmd)
+    app.add_typer(mcap_cli.app, name="mcap", help="MCAP recordings: inspect.")
+
+
+_mount_mcap()
+
+
 
 
 def configure_environment() -> None:
@@ -129,17 +207,38 @@ def synth(
     scenes: Annotated[int, typer.Option(help="Number of scenes.")] = 10,
     samples_per_scene: Annotated[int, typer.Option(help="Key frames per scene.")] = 20,
     seed: Annotated[int, typer.Option(help="Random seed (same seed, same bytes).")] = 0,
+    val_scenes: Annotated[int | None, typer.Option(
+        help="How many of the scenes are val scenes (default: 15 % above 10 scenes).")] = None,
+    instances_per_scene: Annotated[int | None, typer.Option(
+        help="Mean tracked objects per scene (default 32).", min=1)] = None,
+    metadata_only: Annotated[bool, typer.Option(
+        "--metadata-only", help="Tables, calibration and maps only, no sensor files (no LiDAR "
+        "sweeps, no images); the tables are byte-identical to the full world's.")] = False,
+    workers: Annotated[int, typer.Option(
+        help="Processes writing scenes (same bytes for any number).", min=1)] = 1,
 ) -> None:
     """Write the synthetic nuScenes-format world (tables, LiDAR sweeps, camera images)."""
+    from concurrent.futures import ProcessPoolExecutor
+
     from lt3d.synth import generate
 
+    pool = ProcessPoolExecutor(workers) if workers > 1 else None
     try:
-        summary = generate(dataroot, scenes=scenes, samples_per_scene=samples_per_scene, seed=seed)
+        summary = generate(dataroot, scenes=scenes, samples_per_scene=samples_per_scene,
+                           seed=seed, val_scenes=val_scenes, metadata_only=metadata_only,
+                           instances_per_scene=instances_per_scene,
+                           scene_map=None if pool is None else (
+                               lambda fn, jobs: pool.map(fn, jobs)))
     except (LT3DError, ValueError, FileExistsError) as exc:
         raise _fail(exc) from None
+    finally:
+        if pool is not None:
+            pool.shutdown()
     tables = summary.get("counts", {}).get("tables", {})
     console.print(
-        f"synthetic world (simulated, seed {seed}) written to {dataroot}: "
+        f"synthetic world (simulated, seed {seed}"
+        + (", metadata only: no sensor files" if metadata_only else "")
+        + f") written to {dataroot}: "
         + ", ".join(
             f"{k} {tables[k]}"
             for k in ("scene", "sample", "sample_annotation", "sample_data")
@@ -288,8 +387,11 @@ def evaluate(
     by_distance: Annotated[bool, typer.Option(help="AP per ego-distance bin.")] = False,
     by_visibility: Annotated[bool, typer.Option(help="Recall per visibility level.")] = False,
     by_superclass: Annotated[bool, typer.Option(help="Recall per superclass.")] = False,
+    per_box: Annotated[bool, typer.Option(
+        "--per-box/--no-per-box",
+        help="Also write the per-box tables eval_detections/eval_gt.parquet (for SQL).")] = False,
 ) -> None:
-    """Evaluate a submission: metrics_summary.json, curves and per-box tables for SQL."""
+    """Evaluate a submission: metrics_summary.json and curves (--per-box: per-box tables)."""
     from lt3d.metrics.run import run_evaluate
 
     flags = {
@@ -300,7 +402,8 @@ def evaluate(
     }
     try:
         res = run_evaluate(
-            submission, dataset, split, preset, out, store, tuple(k for k, v in flags.items() if v)
+            submission, dataset, split, preset, out, store, tuple(k for k, v in flags.items() if v),
+            per_box=per_box,
         )
     except LT3DError as exc:
         raise _fail(exc) from None

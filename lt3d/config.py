@@ -52,13 +52,98 @@ ROLES = ("lidar", "camera_2d", "camera_3d")
 
 
 class SynthSource(BaseModel):
-    """The synthetic world (``lt3d synth``), generated into the store."""
+    """The synthetic world (``lt3d synth``), generated into the store.
+
+    ``val_scenes``: how many of the ``scenes`` are nuScenes val scenes (default: the generator's
+    share, 15 % above 10 scenes). ``instances_per_scene``: the mean number of tracked objects per
+    scene (default: the catalog's, 32). ``metadata_only``: tables and calibration only, no
+    sensor files (``lt3d synth --metadata-only``): the same tables, so the same dataset, but
+    stages that read images or points cannot run. These are left out of the config's JSON (and
+    so of its hash and the ingest key) when not given, so configs without them keep their keys;
+    given, they are part of both (the two modes never share a source or an ingest record).
+    """
 
     model_config = _FROZEN
     kind: Literal["synth"] = "synth"
     scenes: int = Field(10, ge=1)
     samples_per_scene: int = Field(20, ge=1)
     seed: int = Field(0, ge=0)
+    val_scenes: int | None = Field(default=None, ge=1,
+                                   description="val scenes among the scenes (default: 15 %)")
+    instances_per_scene: int | None = Field(default=None, ge=1,
+                                            description="tracked objects per scene (default 32)")
+    metadata_only: bool = Field(default=False, description="no sensor files (tables only)")
+
+    @model_serializer(mode="wrap")
+    def _without_defaults(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        doc: dict[str, Any] = handler(self)
+        for name in ("val_scenes", "instances_per_scene"):
+            if doc.get(name) is None:
+                doc.pop(name, None)
+        if not doc.get("metadata_only"):
+            doc.pop("metadata_only", None)
+        return doc
+
+
+def _check_metadata_only(cfg: BenchmarkConfig) -> None:
+    """Refuse what a metadata-only synthetic world cannot run: it has no images, no points.
+
+    Raises:
+        ValueError: a registered detector that is not simulated (it reads the sensor files), a
+            fusion method that reads the LiDAR points, or the ablation (its matching grid does).
+    """
+    src = cfg.dataset.source
+    if not isinstance(src, SynthSource) or not src.metadata_only:
+        return
+    from lt3d.detectors.registry import DETECTORS
+    from lt3d.fusion.params import resolve_params
+
+    why = "dataset.source.metadata_only: the world has no sensor files"
+    for role in ROLES:
+        det = getattr(cfg.detectors, role)
+        reg = DETECTORS.get(det.name) if det is not None and det.import_ is None else None
+        if reg is not None and not reg.simulated:
+            raise ValueError(f"{why}, but detectors.{role} ({det.name}) reads them: use a "
+                             "simulated detector or an import, or the full world")
+    for method in cfg.fusion.methods:
+        if resolve_params(method, cfg.fusion_params(method) or None).needs_points:
+            raise ValueError(f"{why}, but fusion method {method!r} inflates the 2D boxes with "
+                             "the LiDAR points: leave it out of fusion.methods")
+    if cfg.report.ablation:
+        raise ValueError(f"{why}, but report.ablation's matching grid fuses with the LiDAR "
+                         "points: set report.ablation = false (lt3d benchmark --metadata-only "
+                         "does)")
+
+
+def metadata_only_config(cfg: BenchmarkConfig) -> tuple[BenchmarkConfig, list[str]]:
+    """``cfg`` on its synthetic world without sensor files (``lt3d benchmark --metadata-only``).
+
+    Sets ``dataset.source.metadata_only`` (a new source and config hash: the two modes never
+    share a source) and leaves out the ablation, whose matching grid reads the LiDAR points.
+
+    Returns:
+        The config and a note per thing left out.
+
+    Raises:
+        InputError: the source is not synthetic, or the config needs the sensor files otherwise
+            (a detector that reads them, a fusion method that reads the points).
+    """
+    if not isinstance(cfg.dataset.source, SynthSource):
+        raise InputError("--metadata-only: expected a config with a synthetic source "
+                         f"(kind \"synth\"), got kind {cfg.dataset.source.kind!r}; a nuScenes "
+                         "metadata download is ingested as it is",
+                         field="dataset.source.kind")
+    changes: dict[str, Any] = {"dataset.source.metadata_only": True}
+    notes: list[str] = []
+    if cfg.report.ablation:
+        changes["report.ablation"] = False
+        notes.append("--metadata-only: the ablation is left out (its matching grid fuses with "
+                     "the LiDAR points, which a metadata-only world has not)")
+    try:
+        return cfg.with_changes(changes), notes
+    except ValidationError as exc:
+        msg = str(exc.errors()[0]["msg"]).removeprefix("Value error, ")
+        raise InputError(f"--metadata-only: {msg}"[:400]) from None
 
 
 class NuScenesSource(BaseModel):
@@ -86,12 +171,29 @@ class NuScenesSource(BaseModel):
         return doc
 
 
+class McapSource(BaseModel):
+    """MCAP recordings (``lt3d ingest mcap``): files, or folders standing for their ``*.mcap``.
+
+    One scene per file. ``mapping``: a mapping TOML (``lt3d mcap inspect FILE`` prints the
+    defaults; sections left out are detected per file). ``splits``: a split-lists JSON file
+    (default: the official nuScenes lists, by scene name). The files' content digests, and the
+    mapping's and the split lists', are part of the ingest key.
+    """
+
+    model_config = _FROZEN
+    kind: Literal["mcap"] = "mcap"
+    paths: tuple[str, ...] = Field(min_length=1, description="MCAP files or folders of them")
+    mapping: str | None = Field(default=None, min_length=1, description="mapping TOML file")
+    splits: str | None = Field(default=None, min_length=1,
+                               description="split-lists JSON file (default: the official lists)")
+
+
 class DatasetConfig(BaseModel):
     """The dataset: its name in the store and where it comes from."""
 
     model_config = _FROZEN
     name: str = Field(pattern=_NAME)
-    source: Annotated[SynthSource | NuScenesSource, Field(discriminator="kind")]
+    source: Annotated[SynthSource | NuScenesSource | McapSource, Field(discriminator="kind")]
 
 
 class SplitsConfig(BaseModel):
@@ -203,6 +305,7 @@ class BenchmarkConfig(BaseModel):
         if self.report.ablation and (self.detectors.camera_2d is None
                                      or self.detectors.camera_3d is None):
             raise ValueError("report.ablation needs detectors.camera_2d and camera_3d")
+        _check_metadata_only(self)
         if not self.evaluation.presets:
             raise ValueError("evaluation.presets: expected at least one preset")
         for preset in self.evaluation.presets:

@@ -9,6 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from lt3d.io.groups import RowGroups, group_rows
 from lt3d.io.store import Dataset
 
 
@@ -36,12 +37,47 @@ def scene_seed(seed: int, scene_token: str) -> np.random.Generator:
     return np.random.default_rng([seed, h])
 
 
+@dataclass(frozen=True)
+class _SceneTables:
+    key: tuple[str, str]
+    samples: RowGroups
+    annotations: RowGroups
+    cameras: RowGroups
+
+
+#: The last dataset's tables grouped by scene: a stage computing many scenes reads each table
+#: once, not once per scene (which made a stage's time grow with scenes x rows).
+_TABLES: list[_SceneTables] = []
+
+
+def _scene_tables(dataset: Dataset) -> _SceneTables:
+    key = (str(dataset.path.resolve()), dataset.fingerprint)
+    if _TABLES and _TABLES[0].key == key:
+        return _TABLES[0]
+    _TABLES.clear()  # one dataset at a time: memory stays bounded by one set of tables
+    samples = dataset.read("samples")
+    annotations = dataset.read("annotations")
+    sensors = dataset.read("sensors")
+    cams = sensors.filter(pc.field("modality") == "camera")
+    at = pc.index_in(cams.column("sample_token"), value_set=samples.column("sample_token"))
+    cam_scene = pc.take(samples.column("scene_token"), at)
+    tables = _SceneTables(key, group_rows(samples, samples.column("scene_token")),
+                          group_rows(annotations, annotations.column("scene_token")),
+                          group_rows(cams, cam_scene))
+    _TABLES.append(tables)
+    return tables
+
+
 def load_scene(dataset: Dataset, scene_token: str) -> SceneInputs:
-    """Read one scene's samples, annotations and camera records."""
-    samples = dataset.read("samples").filter(pc.equal(pc.field("scene_token"), scene_token))
-    samples = samples.sort_by("sample_index")
+    """Read one scene's samples, annotations and camera records.
+
+    The dataset's tables are read once and grouped by scene (:func:`_scene_tables`): the rows
+    are those of filtering each table on the scene, in the same order.
+    """
+    tables = _scene_tables(dataset)
+    samples = tables.samples.rows(scene_token).sort_by("sample_index")
     tokens = samples.column("sample_token")
-    ann = dataset.read("annotations").filter(pc.equal(pc.field("scene_token"), scene_token))
+    ann = tables.annotations.rows(scene_token)
     pos = pc.index_in(ann.column("sample_token"), value_set=tokens)
     ann = ann.append_column("_sample", pos)
     s = pos.to_numpy(zero_copy_only=False).astype(np.int64) if ann.num_rows else np.zeros(0, int)
@@ -50,9 +86,6 @@ def load_scene(dataset: Dataset, scene_token: str) -> SceneInputs:
     dx = ann.column("tx_m").to_numpy() - ex
     dy = ann.column("ty_m").to_numpy() - ey
     ann = ann.append_column("ego_dist_m", pa.array(np.sqrt(dx * dx + dy * dy)))
-    sensors = dataset.read("sensors")
-    cams = sensors.filter(
-        (pc.field("modality") == "camera") & pc.field("sample_token").isin(tokens)
-    )
+    cams = tables.cameras.rows(scene_token)
     cams = cams.append_column("_sample", pc.index_in(cams.column("sample_token"), value_set=tokens))
     return SceneInputs(scene_token, samples, ann, cams)

@@ -19,7 +19,7 @@ import pyarrow as pa
 from lt3d.detectors.scene import SceneInputs, scene_seed
 from lt3d.errors import InputError
 from lt3d.geometry.boxes import Boxes3D
-from lt3d.geometry.camera import CameraBatch, project_boxes_to_cameras
+from lt3d.geometry.camera import CameraBatch, candidate_pairs, project_box_pairs
 from lt3d.geometry.se3 import quat_from_yaw, yaw_from_quat
 from lt3d.taxonomy import load_taxonomy
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
@@ -360,6 +360,29 @@ def sim_camera_3d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
     return _detections_3d(scene, *cat)
 
 
+def _project_own_sample(
+    boxes: Boxes3D, box_sample: NDArrayI64, cams: pa.Table, cam_sample: NDArrayI64
+) -> tuple[NDArrayI64, NDArrayI64, NDArrayF64]:
+    """The valid hull-cut 2D boxes of each box in its own sample's cameras.
+
+    Returns ``(box, camera row, xyxy)`` by box, then camera row: the pairs, in that order, of
+    ``project_boxes_to_cameras(boxes, all cameras, hull=True)`` that are valid and share the
+    box's sample, with the same values. Only the box's own sample's cameras are paired, and
+    :func:`~lt3d.geometry.camera.candidate_pairs` drops the pairs that cannot project (which
+    have no valid box either way): a few pairs per box instead of one per camera of the scene.
+    """
+    order = np.argsort(cam_sample, kind="stable")  # camera rows by sample, in row order
+    batch = CameraBatch.from_columns(cams.take(pa.array(order)))
+    sorted_sample = cam_sample[order]
+    start = np.searchsorted(sorted_sample, box_sample, side="left").astype(np.int64)
+    count = np.searchsorted(sorted_sample, box_sample, side="right").astype(np.int64) - start
+    radius = 0.5 * np.sqrt(np.sum(boxes.size_lwh_m**2, axis=1))
+    cb, ci = candidate_pairs(batch, boxes.center_m, radius, start, count)
+    proj = project_box_pairs(batch, boxes.corners(), cb, ci, hull=True)
+    ok = proj.valid
+    return cb[ok], order[ci[ok]].astype(np.int64), proj.xyxy[ok]
+
+
 def sim_camera_2d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
     """SIMULATED DINO-like 2D detections in every camera image of one scene."""
     tax = load_taxonomy(TAXONOMY)
@@ -380,17 +403,15 @@ def sim_camera_2d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
     rows: dict[str, list[Any]] = {k: [] for k in ("sample", "cam", "cls", "score", "box")}
     if len(keep) and cams.num_rows:
         boxes = Boxes3D.from_columns(ann.take(pa.array(keep)))
-        proj = project_boxes_to_cameras(boxes, CameraBatch.from_columns(cams), hull=True)
-        same = ann_sample[keep][:, None] == cam_sample[None, :]
-        ok = proj.valid & same
-        h = proj.xyxy[..., 3] - proj.xyxy[..., 1]
-        ok &= np.nan_to_num(h) >= p["min_height_px"]
-        b_i, c_i = np.nonzero(ok)
+        b_i, c_i, xyxy = _project_own_sample(boxes, ann_sample[keep], cams, cam_sample)
+        h = xyxy[:, 3] - xyxy[:, 1]
+        ok = np.nan_to_num(h) >= p["min_height_px"]
+        b_i, c_i, xyxy = b_i[ok], c_i[ok], xyxy[ok]
         g = keep[b_i]
         pr = rv[g] * np.exp(-dist[g] / p["recall_range_m"]) * recall_q
         hit = rng.random(len(g)) < pr
         b_i, c_i, g = b_i[hit], c_i[hit], g[hit]
-        box = proj.xyxy[b_i, c_i].copy()
+        box = xyxy[hit].copy()
         wh = np.column_stack([box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]])
         jitter = rng.normal(0, 1, (len(g), 4)) * (p["box_sigma_rel"] * np.tile(wh, 2)
                                                   + p["box_sigma_px"])

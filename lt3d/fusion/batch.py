@@ -25,13 +25,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from scipy.optimize import linear_sum_assignment  # type: ignore[import-untyped,unused-ignore]
 
 from lt3d.fusion.match import TIE_EPS, assign
 from lt3d.fusion.params import FusionParams
 from lt3d.geometry.boxes import Boxes3D
 from lt3d.geometry.camera import CameraBatch, candidate_pairs, project_box_pairs
+from lt3d.jit import njit
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
 #: Candidate (box, camera) pairs projected per call (bounds the temporary arrays).

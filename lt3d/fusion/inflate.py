@@ -18,9 +18,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from lt3d.geometry.camera import backproject_pixels
+from lt3d.jit import njit
 from lt3d.typing import NDArrayF64, NDArrayI64
 
 #: Codes of the depth statistics (the kernel's ``statistic`` argument).

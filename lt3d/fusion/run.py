@@ -28,6 +28,7 @@ from lt3d.fusion.domain import fused_score_domain
 from lt3d.fusion.params import resolve_params
 from lt3d.fusion.points import LIDAR_CHANNEL, load_points
 from lt3d.fusion.provenance import SIDE_TABLES
+from lt3d.io.groups import RowGroups, group_rows
 from lt3d.io.store import Dataset, Store
 
 
@@ -152,11 +153,28 @@ def fuse_job(
         side_tables=SIDE_TABLES,
     )
 
+    grouped: list[tuple[RowGroups, RowGroups | None, RowGroups]] = []
+
+    def by_scene() -> tuple[RowGroups, RowGroups | None, RowGroups]:
+        # Grouped by scene once, on the first scene (lt3d.io.groups): each scene's rows are
+        # those of filtering the whole table on it, in the same order, without a pass over
+        # every row per scene.
+        if not grouped:
+            ds_samples = ds.read("samples", columns=["sample_token", "scene_token"])
+            at = pc.index_in(sensors.column("sample_token"),
+                             value_set=ds_samples.column("sample_token"))
+            grouped.append((
+                group_rows(lidar, lidar.column("scene_token")),
+                group_rows(camera, camera.column("scene_token")) if camera is not None else None,
+                group_rows(sensors, pc.take(ds_samples.column("scene_token"), at))))
+        return grouped[0]
+
     def compute(scene: str) -> SceneOutput:
-        lid = lidar.filter(pc.field("scene_token") == scene)
-        cam = camera.filter(pc.field("scene_token") == scene) if camera is not None else None
+        lidar_by, camera_by, sensors_by = by_scene()
+        lid = lidar_by.rows(scene)
+        cam = camera_by.rows(scene) if camera_by is not None else None
         samples = lid.column("sample_token").unique()
-        sens = sensors.filter(pc.field("sample_token").isin(samples))
+        sens = sensors_by.rows(scene).filter(pc.field("sample_token").isin(samples))
         cam2d = cam if cam_entry is not None and cam_entry.table == "detections_2d" else None
         cam3d = cam if cam_entry is not None and cam_entry.table == "detections_3d" else None
         points = None

@@ -14,10 +14,11 @@ from typing import Any
 
 import llvmlite.ir as llvm_ir
 import numpy as np
-from numba import njit, types
+from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from lt3d.jit import njit
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -47,19 +48,47 @@ def _content_files(folder: Path) -> list[Path]:
     return out
 
 
-def record_files(folder: Path) -> dict[str, Any]:
-    """Write ``folder/.files.json`` describing every (non-dot) file in it; return the record."""
+def record_files(folder: Path,
+                 known: Mapping[str, tuple[int, int, str]] | None = None) -> dict[str, Any]:
+    """Write ``folder/.files.json`` describing every (non-dot) file in it; return the record.
+
+    ``known``: SHA-256 digests the caller computed while writing files (relative path ->
+    ``(bytes, mtime_ns, sha256)``, e.g. from the bytes it wrote); a file whose size and
+    modification time are still those is not read again. Every other file is hashed.
+    """
     files: dict[str, Any] = {}
+    known = known or {}
     for path in _content_files(folder):
         st = path.stat()
-        files[path.relative_to(folder).as_posix()] = {
-            "bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": sha256_file(path)}
+        rel = path.relative_to(folder).as_posix()
+        have = known.get(rel)
+        if have is not None and have[0] == st.st_size and have[1] == st.st_mtime_ns:
+            digest = have[2]
+        else:
+            digest = sha256_file(path)
+        files[rel] = {"bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
     doc = {"version": RECORD_VERSION, "files": files}
     tmp = folder / f"{RECORD}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(doc, sort_keys=True, indent=1) + "\n")
+    tmp.write_text(_record_text(files))
     faults.point("write", folder / RECORD)
     os.replace(tmp, folder / RECORD)
     return doc
+
+
+def _record_text(files: dict[str, Any]) -> str:
+    """The record's text: ``json.dumps(doc, sort_keys=True, indent=1)`` and a newline.
+
+    The same bytes, built with the C string encoder per entry (``json``'s indenting encoder is
+    pure Python: 0.4 s for a dataset of 15,000 sensor files).
+    """
+    enc = json.encoder.encode_basestring_ascii
+    entries = []
+    for rel in sorted(files):
+        e = files[rel]
+        entries.append(f'  {enc(rel)}: {{\n   "bytes": {int(e["bytes"])},\n   "mtime_ns": '
+                       f'{int(e["mtime_ns"])},\n   "sha256": {enc(e["sha256"])}\n  }}')
+    body = ("{\n" + ",\n".join(entries) + "\n }") if entries else "{}"
+    return f'{{\n "files": {body},\n "version": {RECORD_VERSION}\n}}\n'
 
 
 def read_record(folder: Path) -> dict[str, Any] | None:

@@ -71,8 +71,13 @@ class Dataset:
 
     @property
     def dataroot(self) -> Path:
-        """The source dataset root the file paths in ``sensors``/``sweeps`` are relative to."""
-        return Path(self.manifest["dataroot"])
+        """The source dataset root the file paths in ``sensors``/``sweeps`` are relative to.
+
+        A relative ``dataroot`` in the manifest is relative to the dataset folder itself (an
+        MCAP ingest stores its sensor files there: ``"."``).
+        """
+        root = Path(self.manifest["dataroot"])
+        return root if root.is_absolute() else self.path / root
 
     @property
     def fingerprint(self) -> str:

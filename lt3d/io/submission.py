@@ -55,10 +55,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from lt3d.errors import InputError
 from lt3d.io.jsonparse.fastjson import FastPathError, SubmissionArrays, read_submission_arrays
+from lt3d.jit import njit
 from lt3d.typing import NDArrayF64, NDArrayI64
 
 #: Box fields that hold numbers: (field, count, first column of the (N, 13) value table).
@@ -159,7 +159,31 @@ def _first_failures(
     for c in range(bad.shape[0]):
         bad[c] = -1
     for i in range(score.shape[0]):
-        box_failures(i, score, xyz, wlh, quat, vel, bad)
+        if not box_passes(i, score, xyz, wlh, quat, vel):
+            box_failures(i, score, xyz, wlh, quat, vel, bad)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def box_passes(
+    i: int, score: NDArrayF64, xyz: NDArrayF64, wlh: NDArrayF64, quat: NDArrayF64,
+    vel: NDArrayF64,
+) -> bool:  # pragma: no cover - compiled
+    """Whether box ``i`` passes every check of :func:`box_failures` (one test, compiled inline).
+
+    The common case in a few operations: ``x - x`` is 0 iff ``x`` is finite, so one sum says
+    whether all eleven of score, translation, size and rotation are; then the sizes' signs,
+    the quaternion's sum of squares and the velocity's infinities.
+    """
+    s = score[i]
+    x0, x1, x2 = xyz[i, 0], xyz[i, 1], xyz[i, 2]
+    w0, w1, w2 = wlh[i, 0], wlh[i, 1], wlh[i, 2]
+    r0, r1, r2, r3 = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
+    v0, v1 = vel[i, 0], vel[i, 1]
+    finite = (s - s) + (x0 - x0) + (x1 - x1) + (x2 - x2) + (w0 - w0) + (w1 - w1) + (w2 - w2)
+    finite += (r0 - r0) + (r1 - r1) + (r2 - r2) + (r3 - r3)
+    return bool(finite == 0 and w0 > 0 and w1 > 0 and w2 > 0
+                and r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3 != 0
+                and abs(v0) != np.inf and abs(v1) != np.inf)
 
 
 @njit(cache=True, nogil=True)
@@ -171,6 +195,7 @@ def box_failures(
 
     Checks, in order: score finite, translation finite, size finite, size positive, rotation
     finite, rotation of non-zero norm, velocity not infinite (NaN allowed, as the devkit does).
+    Callers test :func:`box_passes` first: only a failing box comes here.
     """
     if not np.isfinite(score[i]) and bad[0] < 0:
         bad[0] = i

@@ -31,9 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
 
 from lt3d.geometry.iou import iou_2d_pairs
+from lt3d.jit import njit
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
 #: COCOeval's IoU thresholds: ``np.linspace(.5, 0.95, 10)``.

@@ -7,9 +7,11 @@ spec metrics.md sections 1 and 3).
 
 from __future__ import annotations
 
+import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -106,6 +108,9 @@ class ClassThresholdResult:
     pred_rows: NDArrayI64  # rows of the filtered predictions, in processing order
     status: npt.NDArray[np.int8]  # FP / TP / IGNORED per row of pred_rows
     match: npt.NDArray[np.int32]  # GT row (TP) or the GT that made it ignored, else -1
+    #: The TP errors of the TPs (rows ``pred_rows[status == TP]``, in that order), as the
+    #: curves used them; None when there is no TP (or no GT of the class).
+    tp_errors: dict[str, NDArrayF64] | None = None
 
 
 class EvalResult:
@@ -150,6 +155,60 @@ class EvalResult:
             self._pred_all = None
         return self._pred
 
+    def pred_column(self, name: str) -> npt.NDArray[Any]:
+        """One field of :attr:`pred` (e.g. ``"score"``), without building the whole table."""
+        if self._pred is not None:
+            return np.asarray(getattr(self._pred, name))
+        assert self._pred_all is not None
+        return np.asarray(getattr(self._pred_all, name)[self.pred_keep])
+
+
+@dataclass(frozen=True)
+class _ClassContext:
+    """What every class's matching shares (the filtered GT, by sample; the predictions' buckets)."""
+
+    levels: tuple[int, ...]
+    hierarchy: bool
+    gt_cls: NDArrayI64
+    gt_parent: NDArrayI64
+    parent_code: NDArrayI64
+    gt_xy: NDArrayF64
+    gt_start: NDArrayI64
+    gt_end: NDArrayI64
+    n_samples: int
+    by_class: NDArrayI64
+    by_class_rank: NDArrayI64
+    offsets: NDArrayI64
+
+
+#: Below this many filtered predictions the classes are matched one after another.
+PARALLEL_MIN_PREDICTIONS = 200_000
+#: At most this many threads match classes at once.
+MAX_THREADS = 4
+
+T = TypeVar("T")
+
+
+def _map_classes(fn: Callable[[int], T], n: int, sizes: list[int]) -> list[T]:
+    """``[fn(0), ..., fn(n - 1)]``, on a few threads when the work is large.
+
+    The matching kernel and numpy's sorts and arithmetic release the GIL, so the classes run
+    side by side; the largest are started first. The result does not depend on the order.
+    """
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cpus = os.cpu_count() or 1
+    threads = min(MAX_THREADS, cpus, n)
+    if threads < 2 or sum(sizes) < PARALLEL_MIN_PREDICTIONS:
+        return [fn(i) for i in range(n)]
+    from concurrent.futures import ThreadPoolExecutor
+
+    order = sorted(range(n), key=lambda i: -sizes[i])
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="lt3d-match") as pool:
+        futures = {i: pool.submit(fn, i) for i in order}
+        return [futures[i].result() for i in range(n)]
+
 
 def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> EvalResult:
     """Evaluate predictions against the split's GT under a preset.
@@ -176,69 +235,93 @@ def evaluate_boxes(pred_all: EvalBoxes, split: SplitGT, preset: EvalPreset) -> E
     gt_end = np.searchsorted(gt.sample, np.arange(n_samples), side="right").astype(np.int64)
     # Filtered predictions by class (ascending row), and their rows among the filtered ones.
     by_class, by_class_rank, offsets = rows_by_class(pred_all.cls, pred_keep, len(names))
+    ctx = _ClassContext(levels, hierarchy, gt_cls, gt_parent, parent_code, gt_xy, gt_start,
+                        gt_end, n_samples, by_class, by_class_rank, offsets)
+    sizes = np.diff(offsets)
+    per_class = _map_classes(
+        lambda c_idx: _match_one_class(c_idx, pred_all, gt, preset, ctx),
+        len(names), [int(x) for x in sizes],
+    )
     results: dict[tuple[str, float, int], ClassThresholdResult] = {}
-    for c_idx, c in enumerate(names):
-        lo, hi = offsets[c_idx], offsets[c_idx + 1]
-        rows = by_class[lo:hi]
-        rows_score = pred_all.score[rows]
-        proc = processing_order(rows_score)
-        rows = rows[proc]
-        rows_score = rows_score[proc]
-        out_rows = by_class_rank[lo:hi][proc]  # rows among the filtered predictions
-        fine = gt_cls == c_idx
-        npos = int(np.count_nonzero(fine))
-        period = tax.info[c].yaw_period_rad
-        if hierarchy:
-            role = np.where(fine, FINE, np.where(gt_parent == parent_code[c_idx], SIBLING, DISTANT))
-            g_rows = np.arange(len(gt), dtype=np.int64)
-            c_xy, c_start, c_end = gt_xy, gt_start, gt_end
-        else:  # only this class's GT take part: match against them alone
-            g_rows = np.flatnonzero(fine)
-            c_xy = gt_xy[g_rows]
-            g_sample = gt.sample[g_rows]
-            c_start = np.searchsorted(g_sample, np.arange(n_samples), side="left")
-            c_end = np.searchsorted(g_sample, np.arange(n_samples), side="right")
-            role = np.full(len(g_rows), FINE)
-        status_all, match_all, dist_all = match_class(
-            pred_all.sample[rows],
-            pred_all.xyz[rows, :2],
-            c_xy,
-            role.astype(np.int8),
-            c_start,
-            c_end,
-            preset.dist_ths,
-            levels,
-        )
-        # The TPs (and so their errors) are the same at every LCA level.
-        tp_cache: dict[int, tuple[dict[str, NDArrayF64], NDArrayF64]] = {}
-        for li, lca in enumerate(levels):
-            for k, d in enumerate(preset.dist_ths):
-                status = status_all[li, k]
-                match = match_all[li, k]
-                if not hierarchy and len(g_rows):
-                    match = np.where(match >= 0, g_rows[np.maximum(match, 0)], -1)
-                is_tp = status == TP
-                if npos == 0 or not is_tp.any():
-                    md = MetricData.no_predictions()
-                else:
-                    if k not in tp_cache:
-                        tp_p = rows[is_tp]
-                        tp_cache[k] = (
-                            tp_errors(pred_all, gt, tp_p, match[is_tp], dist_all[k][is_tp],
-                                      period),
-                            pred_all.score[tp_p],
-                        )
-                    errs, tp_conf = tp_cache[k]
-                    keep = status != IGNORED
-                    md = metric_data(is_tp[keep].astype(float), rows_score[keep], npos, errs,
-                                     tp_conf)
-                results[(c, d, lca)] = ClassThresholdResult(
-                    md, out_rows, status, np.asarray(match, dtype=np.int32)
-                )
+    for part in per_class:  # in the preset's class order, whatever order they ran in
+        results.update(part)
     res = EvalResult(preset, pred_all, gt, pred_keep, gt_keep, results)
     res.summary = summarize(res)
     res.summary["eval_time"] = time.perf_counter() - t0
     return res
+
+
+def _match_one_class(
+    c_idx: int, pred_all: EvalBoxes, gt: EvalBoxes, preset: EvalPreset, ctx: _ClassContext,
+) -> dict[tuple[str, float, int], ClassThresholdResult]:
+    """The matching and curves of class ``c_idx`` at every threshold and LCA level."""
+    c = preset.class_names[c_idx]
+    tax = preset.tax
+    levels = ctx.levels
+    hierarchy = ctx.hierarchy
+    gt_cls, gt_parent, parent_code = ctx.gt_cls, ctx.gt_parent, ctx.parent_code
+    gt_xy, gt_start, gt_end, n_samples = ctx.gt_xy, ctx.gt_start, ctx.gt_end, ctx.n_samples
+    by_class, by_class_rank, offsets = ctx.by_class, ctx.by_class_rank, ctx.offsets
+    results: dict[tuple[str, float, int], ClassThresholdResult] = {}
+    lo, hi = offsets[c_idx], offsets[c_idx + 1]
+    rows = by_class[lo:hi]
+    rows_score = pred_all.score[rows]
+    proc = processing_order(rows_score)
+    rows = rows[proc]
+    rows_score = rows_score[proc]
+    out_rows = by_class_rank[lo:hi][proc]  # rows among the filtered predictions
+    fine = gt_cls == c_idx
+    npos = int(np.count_nonzero(fine))
+    period = tax.info[c].yaw_period_rad
+    if hierarchy:
+        role = np.where(fine, FINE, np.where(gt_parent == parent_code[c_idx], SIBLING, DISTANT))
+        g_rows = np.arange(len(gt), dtype=np.int64)
+        c_xy, c_start, c_end = gt_xy, gt_start, gt_end
+    else:  # only this class's GT take part: match against them alone
+        g_rows = np.flatnonzero(fine)
+        c_xy = gt_xy[g_rows]
+        g_sample = gt.sample[g_rows]
+        c_start = np.searchsorted(g_sample, np.arange(n_samples), side="left")
+        c_end = np.searchsorted(g_sample, np.arange(n_samples), side="right")
+        role = np.full(len(g_rows), FINE)
+    status_all, match_all, dist_all = match_class(
+        pred_all.sample[rows],
+        pred_all.xyz[rows, :2],
+        c_xy,
+        role.astype(np.int8),
+        c_start,
+        c_end,
+        preset.dist_ths,
+        levels,
+    )
+    # The TPs (and so their errors) are the same at every LCA level.
+    tp_cache: dict[int, tuple[dict[str, NDArrayF64], NDArrayF64]] = {}
+    for li, lca in enumerate(levels):
+        for k, d in enumerate(preset.dist_ths):
+            status = status_all[li, k]
+            match = match_all[li, k]
+            if not hierarchy and len(g_rows):
+                match = np.where(match >= 0, g_rows[np.maximum(match, 0)], -1)
+            is_tp = status == TP
+            errs: dict[str, NDArrayF64] | None = None
+            if npos == 0 or not is_tp.any():
+                md = MetricData.no_predictions()
+            else:
+                if k not in tp_cache:
+                    tp_p = rows[is_tp]
+                    tp_cache[k] = (
+                        tp_errors(pred_all, gt, tp_p, match[is_tp], dist_all[k][is_tp],
+                                  period),
+                        pred_all.score[tp_p],
+                    )
+                errs, tp_conf = tp_cache[k]
+                keep = status != IGNORED
+                md = metric_data(is_tp[keep].astype(float), rows_score[keep], npos, errs,
+                                 tp_conf)
+            results[(c, d, lca)] = ClassThresholdResult(
+                md, out_rows, status, np.asarray(match, dtype=np.int32), errs
+            )
+    return results
 
 
 def gt_warnings(

@@ -8,9 +8,9 @@ operation order), so results are bit-identical.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
-from lt3d.io.submission import box_failures
+from lt3d.io.submission import box_failures, box_passes
+from lt3d.jit import njit
 from lt3d.typing import NDArrayF64, NDArrayI64
 
 #: The prediction checks of :func:`check_predictions`, in the order they are reported.
@@ -60,7 +60,8 @@ def _check(
     for c in range(bad.shape[0]):
         bad[c] = -1
     for i in range(n):
-        box_failures(i, score, xyz, wlh, quat, vel, bad)
+        if not box_passes(i, score, xyz, wlh, quat, vel):
+            box_failures(i, score, xyz, wlh, quat, vel, bad)
         s = sample[i]
         dx = xyz[i, 0] - ego_xyz[s, 0]
         dy = xyz[i, 1] - ego_xyz[s, 1]

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
 
+from lt3d.jit import njit
 from lt3d.metrics.arith import NORM_MODE, norm2
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 

@@ -5,22 +5,24 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 
 from lt3d.errors import InputError
 from lt3d.io.parquet import write_table
 from lt3d.io.schemas import EVAL_THRESHOLDS, threshold_suffix
 from lt3d.io.store import staged_dir, write_manifest
-from lt3d.metrics import breakdowns as bd
-from lt3d.metrics.arith import norm2_array
-from lt3d.metrics.evaluate import EvalResult, tp_errors
-from lt3d.metrics.inputs import SplitGT
-from lt3d.metrics.matching import TP
+from lt3d.metrics.gt import LazyTokens, SplitGT
 
-_STATUS = np.array(["FP", "TP", "ignored"], dtype=object)
+if TYPE_CHECKING:  # the evaluation's modules load the kernels: imported where used
+    from lt3d.metrics.evaluate import EvalResult
+
+#: The lca1/lca2 status strings, by status code (FP, TP, IGNORED).
+_STATUS = pa.array(["FP", "TP", "ignored"], pa.string())
+_ERROR_COLUMNS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
 
 
 def details_table(res: EvalResult) -> pa.Table:
@@ -36,85 +38,94 @@ def details_table(res: EvalResult) -> pa.Table:
     return pa.table({**rows, **curves})
 
 
+def _take(values: pa.Array, idx: npt.NDArray[np.integer[Any]]) -> pa.Array:
+    """``values[idx]`` as an Arrow array, null where ``idx < 0`` (no Python object per row)."""
+    if len(values) == 0:  # nothing to point at: every index is -1
+        return pa.nulls(len(idx), values.type)
+    return values.take(pa.array(idx, mask=idx < 0))
+
+
+def _gt_tokens(split: SplitGT) -> pa.Array:
+    """The annotation tokens of the split's GT as an Arrow array (read once, not per box)."""
+    tokens = split.gt_tokens
+    if isinstance(tokens, LazyTokens):
+        return tokens.arrow()
+    return pa.array(list(tokens), pa.string())
+
+
 def eval_tables(res: EvalResult, split: SplitGT) -> tuple[pa.Table, pa.Table]:
-    """``eval_detections`` and ``eval_gt`` of an evaluation."""
+    """``eval_detections`` and ``eval_gt`` of an evaluation.
+
+    Built column by column from the matching's arrays: strings are Arrow ``take``s of the few
+    distinct values (sample tokens, class names, statuses, GT tokens), never a Python object
+    per box.
+    """
+    from lt3d.metrics.matching import TP
+
     preset = res.preset
-    names = preset.class_names
-    keep_g = np.nonzero(res.gt_keep)[0]
-    pred = res.pred
+    names = pa.array(preset.class_names, pa.string())
+    keep_g = np.flatnonzero(res.gt_keep)
     gt = res.gt
-    n, m = len(pred), len(gt)
-    tokens = np.array(split.sample_tokens, dtype=object)
-    gt_tokens = np.array(split.gt_tokens, dtype=object)[keep_g] if m else np.zeros(0, object)
+    sample_tokens = pa.array(split.sample_tokens, pa.string())
+    pred_cls = res.pred_column("cls")
+    n, m = len(pred_cls), len(gt)
+    gt_tokens = _gt_tokens(split).take(pa.array(keep_g)) if m else pa.array([], pa.string())
     det: dict[str, Any] = {
         "row": np.arange(n, dtype=np.int64),
-        "sample_token": tokens[pred.sample] if n else [],
-        "detection_index": pred.index_in_sample.astype(np.int32),
-        "class_name": np.array(names, dtype=object)[pred.cls] if n else [],
-        "score": pred.score,
-        "ego_dist_m": pred.ego_dist,
+        "sample_token": _take(sample_tokens, res.pred_column("sample")),
+        "detection_index": res.pred_column("index_in_sample").astype(np.int32),
+        "class_name": _take(names, pred_cls),
+        "score": res.pred_column("score"),
+        "ego_dist_m": res.pred_column("ego_dist"),
     }
+    visibility = pa.array(split.gt_visibility, pa.string())
     gtd: dict[str, Any] = {
         "annotation_token": gt_tokens,
-        "sample_token": tokens[gt.sample] if m else [],
-        "class_name": np.array(names, dtype=object)[gt.cls] if m else [],
+        "sample_token": _take(sample_tokens, gt.sample),
+        "class_name": _take(names, gt.cls),
         "ego_dist_m": gt.ego_dist,
-        "visibility_level": np.array(split.gt_visibility, dtype=object)[keep_g] if m else [],
+        "visibility_level": visibility.take(pa.array(keep_g)) if m else pa.nulls(0, pa.string()),
         "num_pts": gt.num_pts,
     }
-    errors = {
-        k: np.full(n, np.nan)
-        for k in ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
-    }
+    errors = {k: np.full(n, np.nan) for k in _ERROR_COLUMNS}
     has_err = np.zeros(n, dtype=bool)
+    levels = [lca for lca in (1, 2) if lca in preset.lca_levels]
     for d in EVAL_THRESHOLDS:
         sfx = threshold_suffix(d)
-        tp = np.zeros(n, dtype=bool)
-        gt_tok = np.full(n, None, dtype=object)
-        lca_status = {1: np.full(n, None, dtype=object), 2: np.full(n, None, dtype=object)}
-        matched = np.zeros(m, dtype=bool)
-        pred_row = np.full(m, None, dtype=object)
-        if d in preset.dist_ths:
-            for c in names:
-                r0 = res.results[(c, d, 0)]
-                is_tp = r0.status == TP
-                tp[r0.pred_rows[is_tp]] = True
-                gt_tok[r0.pred_rows[is_tp]] = gt_tokens[r0.match[is_tp]]
-                matched[r0.match[is_tp]] = True
-                pred_row[r0.match[is_tp]] = r0.pred_rows[is_tp]
-                if d == preset.dist_th_tp and is_tp.any():
-                    rows = r0.pred_rows[is_tp]
-                    dx = pred.xyz[rows, :2] - gt.xyz[r0.match[is_tp], :2]
-                    dist = norm2_array(dx[:, 0], dx[:, 1])
-                    e = tp_errors(
-                        pred, gt, rows, r0.match[is_tp], dist, preset.tax.info[c].yaw_period_rad
-                    )
-                    for k, v in e.items():
-                        errors[k][rows] = v
-                    has_err[rows] = True
-                for lca in (1, 2):
-                    if lca in preset.lca_levels:
-                        r = res.results[(c, d, lca)]
-                        lca_status[lca][r.pred_rows] = _STATUS[r.status]
-        det[f"tp_{sfx}"] = tp
-        det[f"gt_token_{sfx}"] = gt_tok
-        det[f"lca1_{sfx}"] = lca_status[1]
-        det[f"lca2_{sfx}"] = lca_status[2]
-        gtd[f"matched_{sfx}"] = matched
-        gtd[f"pred_row_{sfx}"] = pa.array(list(pred_row), pa.int64())
+        if d not in preset.dist_ths:  # not evaluated: no TP, no match, no status
+            det[f"tp_{sfx}"] = np.zeros(n, dtype=bool)
+            for k in (f"gt_token_{sfx}", f"lca1_{sfx}", f"lca2_{sfx}"):
+                det[k] = pa.nulls(n, pa.string())
+            gtd[f"matched_{sfx}"] = np.zeros(m, dtype=bool)
+            gtd[f"pred_row_{sfx}"] = pa.nulls(m, pa.int64())
+            continue
+        gt_of_pred = np.full(n, -1, dtype=np.int32)  # matched GT row of a TP (LCA 0)
+        pred_of_gt = np.full(m, -1, dtype=np.int64)  # eval_detections row matching a GT
+        status = {lca: np.full(n, -1, dtype=np.int8) for lca in levels}
+        for c in preset.class_names:
+            r0 = res.results[(c, d, 0)]
+            is_tp = r0.status == TP
+            tp_rows = r0.pred_rows[is_tp]
+            tp_gt = r0.match[is_tp]
+            gt_of_pred[tp_rows] = tp_gt
+            pred_of_gt[tp_gt] = tp_rows
+            if d == preset.dist_th_tp and r0.tp_errors is not None and len(tp_rows):
+                for k in _ERROR_COLUMNS:
+                    errors[k][tp_rows] = r0.tp_errors[k]
+                has_err[tp_rows] = True
+            for lca in levels:
+                r = res.results[(c, d, lca)]
+                status[lca][r.pred_rows] = r.status
+        det[f"tp_{sfx}"] = gt_of_pred >= 0
+        det[f"gt_token_{sfx}"] = _take(gt_tokens, gt_of_pred)
+        for lca in (1, 2):  # null where the level is not evaluated
+            det[f"lca{lca}_{sfx}"] = (_take(_STATUS, status[lca]) if lca in status
+                                      else pa.nulls(n, pa.string()))
+        gtd[f"matched_{sfx}"] = pred_of_gt >= 0
+        gtd[f"pred_row_{sfx}"] = pa.array(pred_of_gt, pa.int64(), mask=pred_of_gt < 0)
     for k, v in errors.items():
         det[k] = pa.array(v, mask=~has_err)
-    return pa.table({k: _arr(v) for k, v in det.items()}), pa.table(
-        {k: _arr(v) for k, v in gtd.items()}
-    )
-
-
-def _arr(v: Any) -> pa.Array:
-    if isinstance(v, pa.Array | pa.ChunkedArray):
-        return v
-    if isinstance(v, np.ndarray) and v.dtype == object:
-        return pa.array(list(v), pa.string())
-    return pa.array(v)
+    return pa.table(det), pa.table(gtd)
 
 
 BREAKDOWNS = ("confusion", "distance", "visibility", "superclass")
@@ -158,7 +169,7 @@ def check_output_dir(out_dir: str | Path) -> Path:
 
 def write_evaluation(
     res: EvalResult, split: SplitGT, out_dir: str | Path, breakdowns: tuple[str, ...] = (),
-    manifest: Mapping[str, Any] | None = None,
+    manifest: Mapping[str, Any] | None = None, *, per_box: bool = True,
 ) -> dict[str, Path]:
     """Write every output into ``out_dir`` at once: all files appear only if all were written.
 
@@ -166,23 +177,30 @@ def write_evaluation(
     as a whole (:func:`lt3d.io.store.staged_dir`): the folder holds exactly this evaluation's
     files, none of an earlier one. ``out_dir`` must pass :func:`check_output_dir`.
 
-    ``breakdowns`` adds ``breakdown_<name>.parquet`` for each of :data:`BREAKDOWNS` named.
-    ``manifest`` (the pipeline's record of the evaluation) is written last as
-    ``_manifest.json``, with ``files``: the output files' names, in the same commit.
+    ``per_box`` writes the per-box tables ``eval_detections.parquet`` and ``eval_gt.parquet``
+    (:func:`eval_tables`; the largest files, for SQL). ``breakdowns`` adds
+    ``breakdown_<name>.parquet`` for each of :data:`BREAKDOWNS` named. ``manifest`` (the
+    pipeline's record of the evaluation) is written last as ``_manifest.json``, with ``files``:
+    the output files' names, in the same commit.
     """
+    from lt3d.metrics import breakdowns as bd
+
     out = check_output_dir(out_dir)
     for name in breakdowns:
         if name not in BREAKDOWNS:
             raise ValueError(f"unknown breakdown {name!r}; expected one of {BREAKDOWNS}")
     names: list[str] = []
     with staged_dir(out) as tmp:
-        det, gt = eval_tables(res, split)
+        gt: pa.Table | None = None
+        if per_box or {"visibility", "superclass"} & set(breakdowns):
+            det, gt = eval_tables(res, split)
         (tmp / "metrics_summary.json").write_text(json.dumps(res.summary, indent=2) + "\n")
         write_table(details_table(res), tmp / "metrics_details.parquet", "metrics_details")
-        write_table(det, tmp / "eval_detections.parquet", "eval_detections")
-        write_table(gt, tmp / "eval_gt.parquet", "eval_gt")
-        names += ["metrics_summary.json", "metrics_details.parquet", "eval_detections.parquet",
-                  "eval_gt.parquet"]
+        names += ["metrics_summary.json", "metrics_details.parquet"]
+        if per_box:
+            write_table(det, tmp / "eval_detections.parquet", "eval_detections")
+            write_table(gt, tmp / "eval_gt.parquet", "eval_gt")
+            names += ["eval_detections.parquet", "eval_gt.parquet"]
         for name in breakdowns:
             table = {
                 "confusion": lambda: bd.confusion(res),

@@ -10,6 +10,7 @@ evaluate per method and preset, report). A runner executes the steps in order; t
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import time
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import lt3d
 from lt3d.config import BenchmarkConfig
 from lt3d.errors import LT3DError
 from lt3d.fusion.params import resolve_params
@@ -218,18 +220,69 @@ class BenchmarkRun:
         """
         if not self.cfg.report.checks:
             return
+        t0 = time.perf_counter()
+        scope = self.check_scope()
+        passed = self._passed_before(scope)
+        if passed is not None:
+            Registry(self.store).add_stage(self.run_id, StageRecord(
+                "check", f"check:{stage}", None, "passed",
+                f"{passed} checks (passed before on the same artifacts)",
+                time.perf_counter() - t0, {}))
+            return
         from lt3d.reports.duck import run_checks
 
-        t0 = time.perf_counter()
-        results = run_checks(self.store, scope=self.check_scope())
+        results = run_checks(self.store, scope=scope)
         failed = [c for c in results if not c.passed]
         status = "failed" if failed else "passed"
         reason = "; ".join(_check_failure(c, self.cfg.name) for c in failed) or (
             f"{len(results)} checks")
+        if not failed:
+            self._record_passed(scope, len(results))
         Registry(self.store).add_stage(self.run_id, StageRecord(
             "check", f"check:{stage}", None, status, reason, time.perf_counter() - t0, {}))
         if failed:
             raise CheckFailed(f"data checks failed after {stage}: {reason}")
+
+    def _checks_key(self, scope: Scope) -> str:
+        """Content key of one check stage: the check queries' text and the scope's artifacts.
+
+        Each artifact enters with its file record (``.files.json``: every file's size and
+        SHA-256, rewritten whenever the folder's content is), a dataset with its fingerprint and
+        record too, so checks that passed on the same key pass again; a stage finds a damaged
+        artifact (files that differ from their record) and recomputes it before the checks run.
+        """
+        from lt3d.reports.duck import check_files
+
+        h = hashlib.sha256(f"checks-v2 {lt3d.__version__}".encode())
+        for path in check_files():
+            h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+        root = self.store.root
+        folders = [(f"dataset {name} {self.store.open_dataset(name).fingerprint}",
+                    self.store.dataset_path(name)) for name in sorted(scope.datasets)]
+        folders += [(f"key {key}", root / kind / key) for key in sorted(scope.keys)
+                    for kind in ("detections", "evaluations") if (root / kind / key).is_dir()]
+        for label, folder in folders:
+            h.update(label.encode() + b"\0")
+            try:
+                h.update((folder / ".files.json").read_bytes())
+            except OSError:
+                h.update(b"no record")
+        return h.hexdigest()[:32]
+
+    def _passed_before(self, scope: Scope) -> int | None:
+        """The number of checks when these checks passed on this scope before, else None."""
+        path = self.store.root / "artifacts" / "checks" / f"{self._checks_key(scope)}.json"
+        try:
+            return int(json.loads(path.read_text())["passed"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def _record_passed(self, scope: Scope, n: int) -> None:
+        from lt3d.io.store import write_json_atomic
+
+        path = self.store.root / "artifacts" / "checks" / f"{self._checks_key(scope)}.json"
+        write_json_atomic(path, {"passed": n, "datasets": sorted(scope.datasets),
+                                 "keys": sorted(scope.keys), "run_id": self.run_id})
 
     def finish(self, error: BaseException | None = None) -> None:
         """Close the run as ``completed`` (or ``failed`` with the error), then write its page.
@@ -320,6 +373,54 @@ def _check_failure(result: CheckResult, config: str, most: int = 3) -> str:
 
 
 SceneMap = Callable[[Callable[[str], str], list[str]], Iterable[str]]
+
+#: Tasks per fanned-out step and worker when the user gives no ``--scenes-per-task``: enough to
+#: balance scenes of uneven cost over the workers, few enough that the per-task overhead
+#: (Prefect's task runs, Dask's scheduling, the worker's imports) stays small against the work.
+TASKS_PER_WORKER = 4
+
+
+def scenes_per_task(n_scenes: int, workers: int, per_task: int = 0) -> int:
+    """Scenes each fanned-out task computes.
+
+    ``per_task`` when given, else about ``TASKS_PER_WORKER`` tasks per worker:
+    ``ceil(n / (workers * TASKS_PER_WORKER))``, at least 1.
+    """
+    if per_task > 0:
+        return per_task
+    return max(1, -(-n_scenes // (max(1, workers) * TASKS_PER_WORKER)))
+
+
+def scene_batches(scenes: Sequence[str], per_task: int) -> list[list[str]]:
+    """``scenes`` in consecutive batches of ``per_task`` (the last may be smaller)."""
+    k = max(1, per_task)
+    return [list(scenes[i : i + k]) for i in range(0, len(scenes), k)]
+
+
+@dataclass(frozen=True)
+class ProcessSceneMap:
+    """A :data:`SceneMap` over a pool of local worker processes (``--no-prefect --workers N``).
+
+    Scenes go to the workers in batches (:func:`scenes_per_task`); the results come back in
+    scene order. Every scene's computation is deterministic and written to its own staging
+    file, so the outputs are the bytes of a sequential run.
+    """
+
+    workers: int
+    per_task: int = 0
+
+    def __call__(self, fn: Callable[[str], str], scenes: list[str]) -> Iterable[str]:
+        """``fn`` of each scene, computed on the pool; the results in scene order."""
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        if self.workers <= 1 or len(scenes) <= 1:
+            return [fn(s) for s in scenes]
+        chunk = scenes_per_task(len(scenes), self.workers, self.per_task)
+        # forkserver: the parent runs threads (the CLI's progress display, the signal guard).
+        ctx = multiprocessing.get_context("forkserver")
+        with ProcessPoolExecutor(min(self.workers, len(scenes)), mp_context=ctx) as pool:
+            return list(pool.map(fn, scenes, chunksize=chunk))
 
 
 @dataclass(frozen=True)

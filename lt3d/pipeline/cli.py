@@ -159,6 +159,14 @@ def _dask(task_runner: str, workers: int, address: str | None) -> Iterator[str |
         yield scheduler
 
 
+def _dask_workers(address: str) -> int:
+    """The number of workers of the Dask scheduler at ``address`` (at least 1)."""
+    from distributed import Client
+
+    with Client(address, timeout=30) as client:  # type: ignore[no-untyped-call]
+        return max(1, len(client.scheduler_info().get("workers", {})))
+
+
 @contextmanager
 def _local_cluster(workers: int) -> Iterator[str]:
     from distributed import LocalCluster
@@ -178,21 +186,32 @@ def benchmark(
     task_runner: Annotated[str, typer.Option(
         help="threads (default) or dask: fan ingestion, detection and fusion out per scene."
     )] = "threads",
-    workers: Annotated[int, typer.Option(help="Workers of the local Dask cluster.")] = 2,
+    workers: Annotated[int | None, typer.Option(
+        help="Worker processes: of the local Dask cluster (default 2), or of --no-prefect's "
+             "pool for the per-scene work (default 1: none).", min=1)] = None,
+    scenes_per_task: Annotated[int, typer.Option(
+        help="Scenes per fanned-out task (default: about 4 tasks per worker).", min=0)] = 0,
     dask_address: Annotated[str | None, typer.Option(
         help="An existing Dask scheduler (tcp://host:8786); its workers must see the store."
     )] = None,
     force: Annotated[list[str] | None, typer.Option(
         "--force", help="Recompute a stage (detect), a step (detect:lidar:mini_val) or all, "
                         "even when stored. Repeatable.")] = None,
+    metadata_only: Annotated[bool, typer.Option(
+        "--metadata-only", help="Run on the config's synthetic world without sensor files "
+        "(lt3d synth --metadata-only: the same tables, no sweeps or images); the ablation, "
+        "which reads the LiDAR points, is left out.")] = False,
 ) -> None:
     """Run a benchmark config: ingest, detect, calibrate, fuse, evaluate, report.
 
     Ctrl-C (SIGINT) or SIGTERM stops the run at once: one line on stderr, the run recorded as
     ``interrupted``, the temporary Prefect server stopped, exit status 130 (143); finished
     stages are kept and the same command resumes (see :class:`lt3d.runtime.Interruptible`).
+
+    ``--metadata-only`` needs a synthetic source (exit 2 otherwise):
+    :func:`lt3d.config.metadata_only_config`.
     """
-    from lt3d.config import load_config
+    from lt3d.config import dump_toml, load_config, metadata_only_config
     from lt3d.io.store import Store
     from lt3d.pipeline.benchmark import plan
     from lt3d.pipeline.registry import Registry, new_run_id
@@ -207,6 +226,10 @@ def benchmark(
 
     def body() -> None:
         cfg = load_config(config)
+        if metadata_only:
+            cfg, notes = metadata_only_config(cfg)
+            for note in notes:
+                err_console.print(note, highlight=False, soft_wrap=True)
         plan(cfg, "", forced)  # an unknown --force name is an error before anything runs
         if task_runner not in ("threads", "dask"):
             raise LT3DError(f"expected --task-runner threads or dask, got {task_runner!r}")
@@ -215,18 +238,23 @@ def benchmark(
         if not no_prefect:
             configure_prefect(st.root)
         with _progress(len(plan(cfg))) as progress, _prefect_api(no_prefect), \
-                _dask(task_runner, workers, dask_address) as addr:
+                _dask(task_runner, workers or 2, dask_address) as addr:
             guard.displays.append(progress.stop)
             if no_prefect:
-                from lt3d.pipeline.benchmark import run_benchmark
+                from lt3d.pipeline.benchmark import ProcessSceneMap, run_benchmark
 
-                run_benchmark(cfg, st, run_id=run_id, force=forced)
+                n = workers or 1
+                pool = ProcessSceneMap(n, scenes_per_task) if n > 1 else None
+                run_benchmark(cfg, st, run_id=run_id, force=forced, scene_map=pool)
             else:
                 from flows.benchmark import benchmark_flow
 
+                n_workers = (_dask_workers(addr) if dask_address else workers or 2) if addr else 1
                 # Workers may run elsewhere: hand them the store as an absolute path.
                 benchmark_flow(config=str(config), store=str(st.root.resolve()),
-                               dask_address=addr, run_id=run_id, force=list(forced))
+                               config_text=dump_toml(cfg) if metadata_only else None,
+                               dask_address=addr, run_id=run_id, force=list(forced),
+                               workers=n_workers, scenes_per_task=scenes_per_task)
 
     try:
         t0 = time.perf_counter()

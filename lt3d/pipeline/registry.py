@@ -213,11 +213,12 @@ class Registry:
         """Append one stage record to a run."""
         with self.write() as con:
             con.execute(
-                "insert into run_stages select $id, coalesce(max(seq), 0) + 1, $stage, $slot,"
-                " $key, $status, $reason, $seconds, $inputs from run_stages where run_id = $id",
+                "insert into run_stages (run_id, seq, stage, slot, key, status, reason, seconds,"
+                " inputs_json, ended_at) select $id, coalesce(max(seq), 0) + 1, $stage, $slot,"
+                " $key, $status, $reason, $seconds, $inputs, $t from run_stages where run_id = $id",
                 {"id": run_id, "stage": rec.stage, "slot": rec.slot, "key": rec.key,
                  "status": rec.status, "reason": rec.reason, "seconds": rec.seconds,
-                 "inputs": json.dumps(rec.inputs, sort_keys=True)},
+                 "inputs": json.dumps(rec.inputs, sort_keys=True), "t": datetime.now(UTC)},
             )
 
     def add_evaluation(self, run_id: str, method: str, preset: str, detections_key: str,

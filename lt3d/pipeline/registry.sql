@@ -28,8 +28,11 @@ create table if not exists run_stages (
     reason   varchar not null,           -- why: which input key changed, or 'unchanged'
     seconds  double not null,
     inputs_json varchar not null,        -- JSON of the key inputs
+    ended_at timestamptz,                -- when the stage ended (stages run one at a time)
     primary key (run_id, seq)
 );
+-- Registries made before ended_at existed get the column (null in their old rows).
+alter table run_stages add column if not exists ended_at timestamptz;
 create table if not exists run_methods (
     run_id   varchar not null,
     method   varchar not null,           -- lidar-only, mmlf, mmf, ...

@@ -174,7 +174,34 @@ def _ingest_inputs(params: Mapping[str, Any]) -> dict[str, Any]:
         inputs["tables"] = digest.hexdigest()[:16]
         if source.get("splits"):
             inputs["splits"] = _splits_digest(Path(source["splits"]))
+    if source["kind"] == "mcap":
+        inputs.update(_mcap_digests(source))
     return inputs
+
+
+def _mcap_digests(source: Mapping[str, Any]) -> dict[str, Any]:
+    """The content digests of an MCAP source: each file's, the mapping's and the splits'."""
+    from lt3d.io.store import file_digest
+    from lt3d.mcap.ingest import expand_paths
+
+    files = expand_paths(source["paths"])
+    digest = hashlib.sha256()
+    for f in files:
+        try:
+            digest.update(f"{f.name}:{file_digest(f)}\n".encode())
+        except OSError as exc:
+            raise InputError(f"cannot read the MCAP file: {exc.strerror or exc}", file=str(f),
+                             field="dataset.source.paths") from None
+    out: dict[str, Any] = {"files": digest.hexdigest()[:16]}
+    if source.get("mapping"):
+        try:
+            out["mapping"] = file_digest(Path(source["mapping"]))[:16]
+        except OSError as exc:
+            raise InputError(f"cannot read the mapping: {exc.strerror or exc}",
+                             file=str(source["mapping"]), field="dataset.source.mapping") from None
+    if source.get("splits"):
+        out["splits"] = _splits_digest(Path(source["splits"]))
+    return out
 
 
 def _splits_digest(path: Path) -> str:
@@ -202,9 +229,9 @@ def _split_lists(path: Path) -> Any:
 def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
     """Generate (synthetic source) and ingest the dataset; ``ref``: ``dataset``, ``fingerprint``.
 
-    Key: the dataset name, the source config (and, for nuScenes, a digest of its table files),
-    the stage and schema versions. Cached when the key's record exists and the store's
-    dataset still has the recorded fingerprint.
+    Key: the dataset name, the source config (and, for nuScenes, a digest of its table files;
+    for MCAP, of its files, mapping and split lists), the stage and schema versions. Cached
+    when the key's record exists and the store's dataset still has the recorded fingerprint.
     """
     from lt3d.io.ingest.nuscenes import ingest_nuscenes
 
@@ -230,6 +257,13 @@ def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
             final = _synth_source(step, store, key, source, force)
             version = json.loads((final / "lt3d_synth.json").read_text())["version"]
             res = ingest_nuscenes(final, version, store, name=name)
+        elif source["kind"] == "mcap":
+            from lt3d.mcap.ingest import ingest_mcap
+
+            splits = source.get("splits")
+            ingest_mcap(source["paths"], store, name=name, mapping=source.get("mapping"),
+                        splits=_split_lists(Path(splits)) if splits else None)
+            res = None
         else:
             splits = source.get("splits")
             res = ingest_nuscenes(source["dataroot"], source["version"], store, name=name,
@@ -248,7 +282,10 @@ def _ingested(store: Store, name: str, record: Path, source: Path | None) -> str
     """The fingerprint of the dataset when the ingest record matches an intact dataset.
 
     ``source``: the synthetic source folder, which must be intact too (its sensor files are
-    what the detectors and the fusion read).
+    what the detectors and the fusion read), and the one the dataset was ingested from (by its
+    folder's name, the ingest key, so that a copied store still hits): a metadata-only world
+    has the same tables (the same fingerprint) as the full one, so the fingerprint alone cannot
+    tell which of the two the store's dataset points at.
     """
     from lt3d.io.integrity import verify
 
@@ -258,7 +295,12 @@ def _ingested(store: Store, name: str, record: Path, source: Path | None) -> str
         want = json.loads(record.read_text())["fingerprint"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    if store.open_dataset(name).fingerprint != want:
+    ds = store.open_dataset(name)
+    if ds.fingerprint != want:
+        return None
+    if source is not None and ds.dataroot.name != source.name:
+        log.info("dataset %s was ingested from %s, not %s; ingesting it again", name,
+                 ds.dataroot, source)
         return None
     problems = verify(store.dataset_path(name))
     if source is not None:
@@ -301,13 +343,40 @@ def _synth_source(step: Step, store: Store, key: str, source: Mapping[str, Any],
             for listener in SCENE_PROGRESS:
                 listener(step.slot, i + 1, len(jobs))
 
-    generate(partial, scenes=int(source["scenes"]),
-             samples_per_scene=int(source["samples_per_scene"]),
-             seed=int(source["seed"]), scene_map=staged_or_written, resume=True)
+    generate(partial, **_synth_args(source), scene_map=staged_or_written, resume=True)
     shutil.rmtree(staged, ignore_errors=True)
     record_files(partial)
     commit_dir(partial, final)
     return final
+
+
+def _synth_args(source: Mapping[str, Any]) -> dict[str, Any]:
+    """The :func:`lt3d.synth.generate.generate` size arguments of a synthetic source."""
+    val, per_scene = source.get("val_scenes"), source.get("instances_per_scene")
+    return {"scenes": int(source["scenes"]), "samples_per_scene": int(source["samples_per_scene"]),
+            "seed": int(source["seed"]), "val_scenes": None if val is None else int(val),
+            "instances_per_scene": None if per_scene is None else int(per_scene),
+            "metadata_only": bool(source.get("metadata_only", False))}
+
+
+def _dataset_has_images(store: Store, upstream: Upstream) -> bool:
+    """Whether the dataset of the run's evaluations has camera images (the report's gallery).
+
+    A metadata-only world has the same tables, so the same evaluation keys, as the full one:
+    the report key tells the two apart by this (:func:`lt3d.reports.gallery.has_images`).
+    """
+    from lt3d.reports.sensors import has_images
+
+    evals = [r for r in upstream.values() if r.stage == "evaluate"]
+    if not evals:
+        return True
+    try:
+        summary = json.loads((Path(evals[0].ref["path"]) / "metrics_summary.json").read_text())
+        ds = store.open_dataset(str(summary["dataset"]["name"]))
+    except (OSError, ValueError, KeyError, TypeError, LT3DError):
+        return True
+    return has_images(ds.dataroot, lambda: ds.read("sensors", columns=[
+        "file_path", "camera_intrinsic"]))
 
 
 def _synth_partial(store: Store, key: str) -> Path:
@@ -320,10 +389,7 @@ def _synth_jobs(step: Step, store: Store) -> tuple[str, list[Any]]:
 
     inputs = _ingest_inputs(step.params)
     key = f"{step.params['dataset']}-{_hash(inputs)}"
-    src = step.params["source"]
-    return key, plan_scenes(_synth_partial(store, key), scenes=int(src["scenes"]),
-                            samples_per_scene=int(src["samples_per_scene"]),
-                            seed=int(src["seed"]))[1]
+    return key, plan_scenes(_synth_partial(store, key), **_synth_args(step.params["source"]))[1]
 
 
 def ingest_scenes(step: Step, upstream: Upstream, store: Store) -> list[str]:
@@ -471,11 +537,21 @@ def fuse_scenes(step: Step, upstream: Upstream, store: Store) -> list[str]:
     return DetectionCache(store).missing_scenes(spec, ds, split)
 
 
+#: The last fuse job of this process: a worker fusing a batch of scenes of one step reads the
+#: inputs' entries once, not once per scene (which grew with scenes x rows).
+_FUSE_JOB: list[tuple[str, Any]] = []
+
+
 def fuse_scene(step: Step, upstream: Upstream, scene: str, store: Store) -> str:
     """Fuse one scene into the fused entry's staging area; return the scene."""
     from lt3d.fusion.run import fuse_job
 
-    spec, ds, split, compute, _ = fuse_job(**_fuse_args(step, upstream), store=store)
+    args = _fuse_args(step, upstream)
+    key = json.dumps([str(store.root.resolve()), args], sort_keys=True, default=str)
+    if not _FUSE_JOB or _FUSE_JOB[0][0] != key:
+        _FUSE_JOB.clear()
+        _FUSE_JOB.append((key, fuse_job(**args, store=store)))
+    spec, ds, split, compute, _ = _FUSE_JOB[0][1]
     DetectionCache(store).stage_scene(spec, ds, split, scene, compute)
     return scene
 
@@ -611,6 +687,8 @@ def report(step: Step, upstream: Upstream, store: Store) -> StageResult:
         inputs["ablation"] = upstream["ablation"].key
     for method, preset, key in evals:
         inputs[f"{method}/{preset}"] = key
+    if not _dataset_has_images(store, upstream):
+        inputs["images"] = False  # a metadata-only dataset: the gallery shows BEV views only
     key = f"report-{_hash(inputs)}"
     final = store.root / "reports" / key
     force = bool(p.get("_force"))

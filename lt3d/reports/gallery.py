@@ -20,6 +20,9 @@ with the 2D detections of that image; LiDAR and 2D boxes under :data:`MIN_SCORE`
 A fused box is its LiDAR box, so the fused boxes drawn are the ones fusion changed in the
 sample: the example's and the method's other events there, labelled with what changed. The BEV is a
 top-down view of the ego frame at the sample's LIDAR_TOP key frame (x forward, y left).
+A metadata-only dataset (``lt3d synth --metadata-only``, a nuScenes metadata download: tables
+without sensor files, :func:`has_images`) has no camera images: its examples are drawn in BEV
+only, each noting that there are no images.
 
 Labels. In both views the labels are placed without overlapping one another
 (:func:`lt3d.reports.plots.place_labels`), in priority order: the example, the other changes,
@@ -45,6 +48,7 @@ from lt3d.geometry.camera import PinholeCamera
 from lt3d.geometry.se3 import SE3
 from lt3d.io.schemas import BOX_FIELDS
 from lt3d.reports import plots
+from lt3d.reports.sensors import NO_IMAGES, has_images
 from lt3d.typing import NDArrayF64, NDArrayI64
 
 KINDS = ("relabelled", "dropped", "suppressed")
@@ -134,51 +138,97 @@ class Example:
     bev_layout: plots.FigureLayout | None = None
 
 
-def find_events(method: str, lidar: pa.Table, fused: pa.Table) -> list[Event]:
+@dataclass(frozen=True)
+class MethodEvents:
+    """One method's events as columns (no object per LiDAR row; :class:`Event` on demand).
+
+    Attributes:
+        method: the fused method.
+        joined: the LiDAR rows joined to their fused rows, in LiDAR row order: ``_row``,
+            ``sample_token``, ``class_name``, ``score``, ``fused_class``, ``fused_score``.
+        kinds: per kind of :data:`KINDS`, the rows of ``joined`` that are events of that kind.
+    """
+
+    method: str
+    joined: pa.Table
+    kinds: dict[str, NDArrayI64]
+
+    def event(self, kind: str, i: int) -> Event:
+        """The event at row ``i`` of ``joined``."""
+        r = self.joined.slice(i, 1).to_pylist()[0]
+        dropped = kind == "dropped"
+        return Event(self.method, kind, str(r["sample_token"]), int(r["_row"]),
+                     str(r["class_name"]), float(r["score"]),
+                     None if dropped else str(r["fused_class"]),
+                     float("nan") if dropped else float(r["fused_score"]))
+
+    def in_sample(self, token: str) -> list[Event]:
+        """The method's events in one sample: by kind (:data:`KINDS` order), then row."""
+        here = np.nonzero(pc.equal(self.joined.column("sample_token"), token)
+                          .to_numpy(zero_copy_only=False))[0]
+        return [self.event(kind, int(i)) for kind in KINDS
+                for i in np.intersect1d(self.kinds[kind], here)]
+
+    def all(self) -> list[Event]:
+        """Every event: by kind, then row."""
+        return [self.event(kind, int(i)) for kind in KINDS for i in self.kinds[kind]]
+
+
+def method_events(method: str, lidar: pa.Table, fused: pa.Table) -> MethodEvents:
     """Every LiDAR row that ``fused`` relabelled, dropped or suppressed (module docstring)."""
     left = lidar.select([*_JOIN_KEYS, "class_name", "score"]).append_column(
         "_row", pa.array(np.arange(lidar.num_rows, dtype=np.int64)))
     right = fused.select([*_JOIN_KEYS, "class_name", "score"]).rename_columns(
         [*_JOIN_KEYS, "fused_class", "fused_score"])
-    joined = left.join(right, _JOIN_KEYS, join_type="left outer").sort_by("_row")
-    rows = joined.column("_row").to_numpy()
+    joined = left.join(right, _JOIN_KEYS, join_type="left outer").sort_by("_row").select(
+        ["_row", "sample_token", "class_name", "score", "fused_class", "fused_score"])
     score = joined.column("score").to_numpy()
     fscore = joined.column("fused_score").to_numpy(zero_copy_only=False).astype(np.float64)
-    cls = np.asarray(joined.column("class_name").to_pylist(), dtype=object)
-    fcls = np.asarray(joined.column("fused_class").to_pylist(), dtype=object)
     dropped = np.isnan(fscore)
-    relabelled = ~dropped & (fcls != cls)
+    same = pc.equal(joined.column("class_name"), joined.column("fused_class"))
+    relabelled = ~dropped & ~pc.fill_null(same, True).to_numpy(zero_copy_only=False)
     suppressed = (~dropped & ~relabelled & (score >= MIN_SCORE)
                   & (fscore <= SUPPRESS_RATIO * score))
-    tokens = joined.column("sample_token").to_pylist()
-    out: list[Event] = []
-    for kind, mask in (("relabelled", relabelled), ("dropped", dropped),
-                       ("suppressed", suppressed)):
-        for i in np.nonzero(mask)[0]:
-            out.append(Event(method, kind, str(tokens[i]), int(rows[i]), str(cls[i]),
-                             float(score[i]), None if dropped[i] else str(fcls[i]),
-                             float(fscore[i])))
-    return out
+    kinds = {"relabelled": np.nonzero(relabelled)[0], "dropped": np.nonzero(dropped)[0],
+             "suppressed": np.nonzero(suppressed)[0]}
+    return MethodEvents(method, joined, kinds)
 
 
-def choose(events: Sequence[Event], max_examples: int) -> list[Event]:
-    """Up to ``max_examples`` events, one per sample, round-robin over kind and method."""
-    queues: dict[tuple[str, str], list[Event]] = {}
-    methods = sorted({e.method for e in events})
+def find_events(method: str, lidar: pa.Table, fused: pa.Table) -> list[Event]:
+    """Every LiDAR row that ``fused`` relabelled, dropped or suppressed, as :class:`Event`."""
+    return method_events(method, lidar, fused).all()
+
+
+def choose_events(methods: Sequence[MethodEvents], max_examples: int) -> list[Event]:
+    """Up to ``max_examples`` events, one per sample, round-robin over kind and method.
+
+    Per (kind, method) the events are ordered by decreasing LiDAR score, then sample token and
+    LiDAR row (sorted as columns); only the events taken or skipped become objects.
+    """
+    queues: list[tuple[MethodEvents, str, NDArrayI64]] = []
+    by_name = sorted(methods, key=lambda m: m.method)
     for kind in KINDS:
-        for m in methods:
-            q = [e for e in events if e.kind == kind and e.method == m]
-            q.sort(key=lambda e: (-e.lidar_score, e.sample_token, e.lidar_row))
-            if q:
-                queues[(kind, m)] = q
+        for m in by_name:
+            idx = m.kinds[kind]
+            if idx.size == 0:
+                continue
+            tokens = pc.rank(m.joined.column("sample_token").take(pa.array(idx)),
+                             sort_keys="ascending", tiebreaker="dense").to_numpy()
+            score = m.joined.column("score").to_numpy()[idx]
+            rows = m.joined.column("_row").to_numpy()[idx]
+            queues.append((m, kind, idx[np.lexsort((rows, tokens, -score))]))
+    heads = [0] * len(queues)
+    tokens_of = [m.joined.column("sample_token") for m, _, _ in queues]
     chosen: list[Event] = []
     used: set[str] = set()
-    while len(chosen) < max_examples and any(queues.values()):
-        for q in queues.values():
-            while q and q[0].sample_token in used:
-                q.pop(0)
-            if q and len(chosen) < max_examples:
-                e = q.pop(0)
+    while len(chosen) < max_examples and any(h < len(q[2]) for h, q in zip(heads, queues,
+                                                                              strict=True)):
+        for j, (m, kind, order) in enumerate(queues):
+            while heads[j] < len(order) and tokens_of[j][int(order[heads[j]])].as_py() in used:
+                heads[j] += 1
+            if heads[j] < len(order) and len(chosen) < max_examples:
+                e = m.event(kind, int(order[heads[j]]))
+                heads[j] += 1
                 chosen.append(e)
                 used.add(e.sample_token)
     return chosen
@@ -437,6 +487,7 @@ def build_gallery(
     gt_class_column: str,
     dataroot: Path,
     max_examples: int = 6,
+    images: bool | None = None,
 ) -> list[Example]:
     """The gallery examples (module docstring).
 
@@ -449,13 +500,16 @@ def build_gallery(
         gt_class_column: the annotations' class column of the detections' taxonomy.
         dataroot: the dataset root the image paths are relative to.
         max_examples: the most examples.
+        images: whether the dataset has camera images (default: :func:`has_images`); without
+            them each example is its BEV only, noted :data:`NO_IMAGES`.
     """
-    events = [e for m in fused_methods for e in find_events(m.method, lidar, m.fused)]
+    if images is None:
+        images = has_images(dataroot, sensors)
+    found = {m.method: method_events(m.method, lidar, m.fused) for m in fused_methods}
     by_method = {m.method: m for m in fused_methods}
     cams_all = sensors.filter(pc.field("camera_intrinsic").is_valid())
-    lidar_tokens = np.asarray(lidar.column("sample_token").to_pylist(), dtype=object)
     out: list[Example] = []
-    for event in choose(events, max_examples):
+    for event in choose_events(list(found.values()), max_examples):
         m = by_method[event.method]
         tok = event.sample_token
         lid = _rows(lidar, "sample_token", tok)
@@ -463,14 +517,15 @@ def build_gallery(
         gt_cls = [str(c) for c in gt.column(gt_class_column).to_pylist()]
         sample = _rows(samples, "sample_token", tok).to_pylist()[0]
         # Rows of the events within the sample's LiDAR rows (filtering keeps the row order).
-        in_sample = np.nonzero(lidar_tokens == tok)[0]
+        in_sample = np.nonzero(pc.equal(lidar.column("sample_token"), tok)
+                               .to_numpy(zero_copy_only=False))[0]
 
         def local(e: Event, in_sample: NDArrayI64 = in_sample) -> Event:
             return replace(e, lidar_row=int(np.searchsorted(in_sample, e.lidar_row)))
 
         ev = local(event)
-        others = [local(e) for e in events if e.method == event.method
-                  and e.sample_token == tok and e.lidar_row != event.lidar_row]
+        others = [local(e) for e in found[event.method].in_sample(tok)
+                  if e.lidar_row != event.lidar_row]
         box = _boxes(lid.slice(ev.lidar_row, 1))
         cams = _rows(cams_all, "sample_token", tok)
         pick = _pick_camera(box, cams)
@@ -480,6 +535,8 @@ def build_gallery(
         cam_layout: plots.FigureLayout | None = None
         if pick is None:
             note = "the box is in no camera image"
+        elif not images:
+            note = NO_IMAGES
         else:
             row = cams.slice(pick, 1).to_pylist()[0]
             channel = str(row["channel"])

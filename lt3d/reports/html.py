@@ -77,6 +77,7 @@ from lt3d.io.parquet import read_table
 from lt3d.io.store import Store, in_split, staged_dir
 from lt3d.pipeline.registry import Registry
 from lt3d.reports import gallery, plots
+from lt3d.reports.sensors import NO_IMAGES, has_images
 from lt3d.taxonomy import GROUPS
 from lt3d.typing import NDArrayF64, NDArrayI64
 
@@ -975,12 +976,17 @@ def _gallery_section(r: _Run, max_examples: int) -> list[Block]:
     column = f"class_{taxonomy.replace('-', '_')}"
     if column not in ann.column_names:
         column = "class_nuscenes_lt3d"
+    sensors = ds.read("sensors")
+    images = has_images(ds.dataroot, sensors)
     examples = gallery.build_gallery(cache.open(lidar_key), fused, ds.read("samples"),
-                                     ds.read("sensors"), ann, column, ds.dataroot, max_examples)
+                                     sensors, ann, column, ds.dataroot, max_examples, images)
     if not examples:
         return [Text("Fusion changed no LiDAR box of this run (nothing relabelled, removed or"
                      " suppressed).")]
-    blocks: list[Block] = [Text(
+    blocks: list[Block] = [] if images else [Text(
+        f"{NO_IMAGES.capitalize()} (its tables come without sensor files): each example"
+        " is drawn in BEV only.")]
+    blocks += [Text(
         "LiDAR boxes that fusion relabelled, removed or suppressed (score at most"
         f" {gallery.SUPPRESS_RATIO:g} times the LiDAR score), one per sample, in a fixed order."
         " In the images, 3D boxes are drawn as their projected 2D boxes (what late fusion"

@@ -6,6 +6,9 @@ separating-plane order, each part's front faces with ``cv2.fillPoly`` and a per-
 Parts entirely outside a wide frustum are culled and polygons are clipped against the near plane
 before projection, so boxes behind or beside the camera are handled. An id buffer drawn the same
 way tells, per object, how many of its projected pixels are visible.
+
+``render(..., image=False)`` (``lt3d synth --metadata-only``) draws the id buffer and the
+per-object masks only: the same pixel counts (so the same visibility levels), no image.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ NEAR_M = 0.3
 SHIFT = 3  # fractional bits of the polygon vertices given to OpenCV
 _SCALE = float(1 << SHIFT)
 HAZE_M = 350.0
+#: The faces whose bits are set in a 6-bit code (bit f: face f of FACE_CORNERS faces the camera).
+_FRONT_FACES = tuple(tuple(f for f in range(6) if code >> f & 1) for code in range(64))
 
 
 @dataclass(frozen=True)
@@ -38,13 +43,14 @@ class CameraView:
         sensor: the calibrated sensor.
         planes_cam: (5, 4) half-spaces in the camera frame: the near plane (polygons are clipped
             against it) and a wide frustum (parts entirely outside one of them are culled).
-        background_bgr: (H, W, 3) sky / ground background for a level ego.
+        background_bgr: (H, W, 3) sky / ground background for a level ego; None for a view
+            that renders no image (``make_view(..., image=False)``).
         haze_rgb: (3,) colour distant surfaces fade to.
     """
 
     sensor: Sensor
     planes_cam: NDArrayF64
-    background_bgr: np.ndarray
+    background_bgr: np.ndarray | None
     haze_rgb: NDArrayF64
 
 
@@ -53,8 +59,11 @@ def _bgr(rgb: NDArrayF64 | RGB) -> tuple[int, int, int]:
     return min(max(b, 0), 255), min(max(g, 0), 255), min(max(r, 0), 255)
 
 
-def make_view(sensor: Sensor, world: WorldParams) -> CameraView:
-    """Clip planes and background of a camera (the ego is level in the synthetic world)."""
+def make_view(sensor: Sensor, world: WorldParams, *, image: bool = True) -> CameraView:
+    """Clip planes and background of a camera (the ego is level in the synthetic world).
+
+    ``image=False``: no background (the view only counts pixels, see :func:`render`).
+    """
     k = sensor.intrinsic
     w, h = sensor.width_px, sensor.height_px
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
@@ -69,6 +78,9 @@ def make_view(sensor: Sensor, world: WorldParams) -> CameraView:
         ]
     )
     ego_SE3_cam = sensor.ego_SE3_sensor
+    horizon = np.array(world.horizon_rgb, dtype=np.float64)
+    if not image:
+        return CameraView(sensor=sensor, planes_cam=planes, background_bgr=None, haze_rgb=horizon)
     # The background is smooth: compute it at 1/4 resolution and upsample.
     scale = 4
     u, v = np.meshgrid(
@@ -78,9 +90,7 @@ def make_view(sensor: Sensor, world: WorldParams) -> CameraView:
     rays_ego = rays_cam @ ego_SE3_cam.rotation.T
     norm = np.linalg.norm(rays_ego, axis=-1)
     elevation = np.arcsin(rays_ego[..., 2] / norm)
-    sky, horizon, ground = (
-        np.array(c, dtype=np.float64) for c in (world.sky_rgb, world.horizon_rgb, world.ground_rgb)
-    )
+    sky, ground = (np.array(c, dtype=np.float64) for c in (world.sky_rgb, world.ground_rgb))
     frac = np.clip(elevation / 0.45, 0.0, 1.0)[..., None] ** 0.6
     sky_img = horizon * (1.0 - frac) + sky * frac
     with np.errstate(divide="ignore"):
@@ -168,12 +178,12 @@ class Render:
     """One camera image and the per-object pixel counts.
 
     Attributes:
-        image_bgr: (H, W, 3) image.
+        image_bgr: (H, W, 3) image; None when rendered without one (``image=False``).
         visible_px: (O,) visible pixels per object of the bodies.
         unoccluded_px: (O,) pixels the object would cover alone (inside the image).
     """
 
-    image_bgr: np.ndarray
+    image_bgr: np.ndarray | None
     visible_px: NDArrayI64
     unoccluded_px: NDArrayI64
 
@@ -185,36 +195,71 @@ class Scenery:
     Attributes:
         bodies: the objects.
         corners_m: (P, 8, 3) part corners, global frame.
-        face_rgb: (P, 6, 3) shaded face colours (before distance haze).
+        face_rgb: (P, 6, 3) shaded face colours (before distance haze); None without an image.
         parts_of: part indices of each object.
         need_visibility: (O,) objects whose visible / unoccluded pixels are counted.
-        ground: ground polygons.
+        ground: ground polygons; None for a scenery that is only counted, not drawn.
     """
 
     bodies: Bodies
     corners_m: NDArrayF64
-    face_rgb: NDArrayF64
+    face_rgb: NDArrayF64 | None
     parts_of: list[NDArrayI64]
     need_visibility: NDArrayBool
-    ground: GroundLayer
+    ground: GroundLayer | None
 
 
 def make_scenery(
-    bodies: Bodies, sun_dir: NDArrayF64, need_visibility: NDArrayBool, ground: GroundLayer
+    bodies: Bodies, sun_dir: NDArrayF64, need_visibility: NDArrayBool, ground: GroundLayer | None
 ) -> Scenery:
-    """Precompute the per-keyframe drawing data shared by the six cameras."""
-    shade = bodies.face_shade(sun_dir)
+    """Precompute the per-keyframe drawing data shared by the six cameras.
+
+    ``ground`` None: a scenery without colours, whose :func:`render` draws no image (only the
+    pixel counts, which do not depend on the colours or the ground).
+    """
     order = np.argsort(bodies.part_obj, kind="stable")
     bounds = np.searchsorted(bodies.part_obj[order], np.arange(len(bodies.oid) + 1))
     parts_of = [order[bounds[o] : bounds[o + 1]].astype(np.int64) for o in range(len(bodies.oid))]
     return Scenery(
         bodies=bodies,
         corners_m=bodies.part_corners(),
-        face_rgb=bodies.part_rgb[:, None, :] * shade[:, :, None],
+        face_rgb=None if ground is None else (
+            bodies.part_rgb[:, None, :] * bodies.face_shade(sun_dir)[:, :, None]),
         parts_of=parts_of,
         need_visibility=need_visibility,
         ground=ground,
     )
+
+
+def _crop(polys: list[np.ndarray], width: int, height: int) -> tuple[int, int, int, int] | None:
+    """The pixel rectangle ``(x0, y0, x1, y1)`` an object's mask is counted in (None: empty)."""
+    allpts = np.concatenate(polys) >> SHIFT
+    x0, y0 = np.maximum(allpts.min(axis=0), 0)
+    x1, y1 = np.minimum(allpts.max(axis=0) + 2, [width, height])
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def _faces_touching(faces: list[tuple[int, np.ndarray]],
+                    crops: dict[int, tuple[int, int, int, int]]) -> list[bool]:
+    """Per face: whether it may fill a pixel of one of the rectangles ``(x0, y0, x1, y1)``.
+
+    A face's pixels lie within its vertices' pixel range; two pixels of margin keep this
+    conservative (a face wrongly kept costs time, never a wrong count).
+    """
+    if not crops or not faces:
+        return [False] * len(faces)
+    sizes = np.array([len(pts) for _o, pts in faces])
+    vertices = np.concatenate([pts for _o, pts in faces]) >> SHIFT
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    lo = np.minimum.reduceat(vertices, starts, axis=0) - 2
+    hi = np.maximum.reduceat(vertices, starts, axis=0) + 3  # [lo, hi) in pixels
+    rect = np.array(list(crops.values()), dtype=np.int64)  # (K, 4)
+    hit = ((lo[:, None, 0] < rect[None, :, 2]) & (hi[:, None, 0] > rect[None, :, 0])
+           & (lo[:, None, 1] < rect[None, :, 3]) & (hi[:, None, 1] > rect[None, :, 1]))
+    touching: NDArrayBool = np.any(hit, axis=1)
+    return [bool(t) for t in touching]
 
 
 def render(view: CameraView, global_SE3_cam: SE3, scenery: Scenery) -> Render:
@@ -227,19 +272,23 @@ def render(view: CameraView, global_SE3_cam: SE3, scenery: Scenery) -> Render:
 
     Returns:
         The image and, per object of ``scenery.bodies``, visible and unoccluded pixel counts
-        (zero for objects not in ``scenery.need_visibility``).
+        (zero for objects not in ``scenery.need_visibility``). Without an image (a view made
+        with ``image=False`` or a scenery without ground) only the id buffer and the masks are
+        drawn: the same counts, ``image_bgr`` None.
     """
     sensor = view.sensor
     width, height = sensor.width_px, sensor.height_px
-    img = view.background_bgr.copy()
     cam_SE3_global = global_SE3_cam.inverse()
     planes = view.planes_cam
-
     near = planes[:1]
-    for poly, rgb in zip(scenery.ground.polygons, scenery.ground.rgb, strict=True):
-        clipped = clip_polygon(cam_SE3_global.transform_points(poly), near)
-        if len(clipped) >= 3:
-            cv2.fillPoly(img, [_project(view, clipped)], _bgr(rgb), cv2.LINE_AA, SHIFT)
+    img: np.ndarray | None = None
+    if (view.background_bgr is not None and scenery.ground is not None
+            and scenery.face_rgb is not None):
+        img = view.background_bgr.copy()
+        for poly, rgb in zip(scenery.ground.polygons, scenery.ground.rgb, strict=True):
+            clipped = clip_polygon(cam_SE3_global.transform_points(poly), near)
+            if len(clipped) >= 3:
+                cv2.fillPoly(img, [_project(view, clipped)], _bgr(rgb), cv2.LINE_AA, SHIFT)
 
     bodies = scenery.bodies
     n_obj = len(bodies.oid)
@@ -280,16 +329,19 @@ def render(view: CameraView, global_SE3_cam: SE3, scenery: Scenery) -> Render:
         ],
         axis=1,
     )
-    haze = np.minimum(obj_dist / HAZE_M, 0.6)
-    face_rgb = scenery.face_rgb * (1.0 - haze[bodies.part_obj])[:, None, None] + (
-        view.haze_rgb[None, None, :] * haze[bodies.part_obj][:, None, None]
-    )
-    face_bgr = np.clip(np.round(face_rgb[..., ::-1]), 0, 255).astype(np.int64).tolist()
+    face_bgr: list[list[list[int]]] = []
+    if img is not None and scenery.face_rgb is not None:
+        haze = np.minimum(obj_dist / HAZE_M, 0.6)
+        face_rgb = scenery.face_rgb * (1.0 - haze[bodies.part_obj])[:, None, None] + (
+            view.haze_rgb[None, None, :] * haze[bodies.part_obj][:, None, None]
+        )
+        face_bgr = np.clip(np.round(face_rgb[..., ::-1]), 0, 255).astype(np.int64).tolist()
 
     # Drawing units: an object, or each part of an object with independent parts.
     units: list[tuple[float, int, list[int]]] = []
+    is_culled = culled.tolist()
     for o in range(n_obj):
-        parts = [int(p) for p in scenery.parts_of[o] if not culled[p]]
+        parts = [p for p in scenery.parts_of[o].tolist() if not is_culled[p]]
         if not parts:
             continue
         if bodies.independent[o]:
@@ -298,36 +350,45 @@ def render(view: CameraView, global_SE3_cam: SE3, scenery: Scenery) -> Render:
             units.append((float(obj_dist[o]), o, parts))
     units.sort(key=lambda u: (-u[0], u[1], u[2][0]))
 
+    # The faces to draw, in drawing order: (object, polygon in 1/2**SHIFT pixels).
+    faces: list[tuple[int, np.ndarray]] = []
     obj_polys: dict[int, list[np.ndarray]] = {}
+    uv_faces = np.ascontiguousarray(uv_all[:, FACE_CORNERS])  # (P, 6, 4, 2): face f of part p
+    front_code = (front.astype(np.int64) @ (1 << np.arange(6))).tolist()  # bit f: face f
+    in_front = all_in.tolist()
     for _dist, o, parts in units:
         if len(parts) > 1:
             idx = np.array(parts)
             order = _part_order(cam_local[o], bodies.part_offset_m[idx], bodies.part_half_m[idx])
             parts = [parts[i] for i in order]
-        oid = int(bodies.oid[o]) + 1
         keep = bool(scenery.need_visibility[o])
         for p in parts:
-            for f in np.nonzero(front[p])[0]:
-                if all_in[p]:
-                    pts = uv_all[p, FACE_CORNERS[f]]
+            for f in _FRONT_FACES[front_code[p]]:
+                if in_front[p]:
+                    pts = uv_faces[p, f]
                 else:
                     poly = clip_polygon(corners_cam[p, FACE_CORNERS[f]], near)
                     if len(poly) < 3:
                         continue
                     pts = _project(view, poly)
-                colour = face_bgr[p][f]
-                cv2.fillPoly(img, [pts], colour, cv2.LINE_AA, SHIFT)
-                cv2.fillPoly(ids, [pts], oid, cv2.LINE_8, SHIFT)
+                if img is not None:
+                    cv2.fillPoly(img, [pts], face_bgr[p][f], cv2.LINE_AA, SHIFT)
+                faces.append((o, pts))
                 if keep:
                     obj_polys.setdefault(o, []).append(pts)
 
-    for o, polys in obj_polys.items():
-        allpts = np.concatenate(polys) >> SHIFT
-        x0, y0 = np.maximum(allpts.min(axis=0), 0)
-        x1, y1 = np.minimum(allpts.max(axis=0) + 2, [width, height])
-        if x1 <= x0 or y1 <= y0:
-            continue
-        mask = np.zeros((int(y1 - y0), int(x1 - x0)), dtype=np.uint8)
+    crops = {o: c for o, polys in obj_polys.items()
+             if (c := _crop(polys, width, height)) is not None}
+    # Only the crops of the counted objects are read from the id buffer: without an image, a
+    # face that touches none of them is not drawn (the counts are the same).
+    drawn = _faces_touching(faces, crops) if img is None else [True] * len(faces)
+    for (o, pts), draw in zip(faces, drawn, strict=True):
+        if draw:
+            cv2.fillPoly(ids, [pts], int(bodies.oid[o]) + 1, cv2.LINE_8, SHIFT)
+
+    for o, (x0, y0, x1, y1) in crops.items():
+        polys = obj_polys[o]
+        mask = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
         offset = np.array([x0, y0], dtype=np.int32) << SHIFT
         cv2.fillPoly(mask, [pp - offset for pp in polys], 1, cv2.LINE_8, SHIFT)
         unoccluded[o] = int(np.count_nonzero(mask))

@@ -11,6 +11,13 @@ LIDAR_TOP sweep at the sample timestamp and six images staggered as in the real 
 ``sample_data`` with its own ``ego_pose`` (same token, as in nuScenes). ``num_lidar_pts`` is the
 number of written (float32) points inside the annotation box; the visibility level bins the
 annotation's visible pixels over its unoccluded pixels, both summed over the six cameras.
+
+``metadata_only=True`` (``lt3d synth --metadata-only``, like the nuScenes metadata download)
+writes the same tables, maps and summary but no sensor files: every sweep is still cast and
+counted and every camera's id buffer still drawn, so ``num_lidar_pts`` and the visibility levels
+(and so every table byte) are those of the full world; only the bytes of the sweeps, the images
+and their encoding are skipped. ``lt3d_synth.json`` records the mode (it, and its file count,
+differ between the modes; the tables do not).
 """
 
 from __future__ import annotations
@@ -100,16 +107,20 @@ def _load_splits() -> dict[str, list[str]]:
 
 
 def choose_scenes(
-    rng: np.random.Generator, n_scenes: int, splits: dict[str, list[str]]
+    rng: np.random.Generator, n_scenes: int, splits: dict[str, list[str]],
+    val_scenes: int | None = None,
 ) -> tuple[str, list[tuple[str, str]]]:
     """The nuScenes version and (scene name, split) of each scene, sorted by name.
 
     Up to 10 scenes use ``v1.0-mini`` and the mini_train / mini_val names (8 + 2 at 10 scenes,
     at least one val scene from 2 scenes on); more use ``v1.0-trainval`` with names drawn from
-    train and val (about 85 / 15, at least one of each).
+    train and val (about 85 / 15, at least one of each). ``val_scenes``: how many are val scenes
+    instead (e.g. all 150 nuScenes val scenes and a few dozen train scenes); at least one scene
+    stays a train scene.
 
     Raises:
-        ValueError: more scenes than the official train + val lists hold.
+        ValueError: more scenes than the official train + val lists hold, or more val scenes
+            than the val list holds (or than ``n_scenes - 1``).
     """
     if n_scenes <= MAX_MINI_SCENES:
         version, train_key, val_key = MINI_VERSION, "mini_train", "mini_val"
@@ -117,11 +128,19 @@ def choose_scenes(
     else:
         version, train_key, val_key = TRAINVAL_VERSION, "train", "val"
         n_val = max(1, round(n_scenes * VAL_FRACTION))
+    if val_scenes is not None:
+        most = min(len(splits[val_key]), n_scenes - 1)
+        if not 1 <= val_scenes <= most:
+            raise ValueError(f"val_scenes: expected 1..{most} for {n_scenes} scenes "
+                             f"({version} has {len(splits[val_key])} {val_key} scenes), "
+                             f"got {val_scenes}")
+        n_val = val_scenes
     n_val = min(n_val, len(splits[val_key]))
     n_train = n_scenes - n_val
     if n_train > len(splits[train_key]) or n_train < 1:
         have = len(splits[train_key]) + len(splits[val_key])
-        raise ValueError(f"scenes: expected 1..{have}, got {n_scenes}")
+        raise ValueError(f"scenes: expected 1..{have}, got {n_scenes}"
+                         + (f" with {n_val} val scenes" if val_scenes is not None else ""))
     train = rng.choice(splits[train_key], size=n_train, replace=False)
     val = rng.choice(splits[val_key], size=n_val, replace=False)
     chosen = [(str(n), train_key) for n in train] + [(str(n), val_key) for n in val]
@@ -129,18 +148,21 @@ def choose_scenes(
 
 
 def allocate_instances(
-    rng: np.random.Generator, catalog: Catalog, scene_splits: list[str]
+    rng: np.random.Generator, catalog: Catalog, scene_splits: list[str],
+    instances_per_scene: int | None = None,
 ) -> list[dict[str, tuple[int, int]]]:
     """How many instances of each category each scene gets: category -> (count, guaranteed).
 
     Per split, a category gets its expected share of ``instances_per_scene * scenes`` (randomly
     rounded) but at least its ``min_per_split``; instances go to random scenes of the split.
+    ``instances_per_scene``: default the catalog's ``[world]`` value.
     """
     out: list[dict[str, tuple[int, int]]] = [{} for _ in scene_splits]
     total_weight = sum(c.weight for c in catalog.categories.values())
+    per_scene = instances_per_scene or catalog.world.instances_per_scene
     for split in dict.fromkeys(scene_splits):
         members = [i for i, s in enumerate(scene_splits) if s == split]
-        n_instances = len(members) * catalog.world.instances_per_scene
+        n_instances = len(members) * per_scene
         for name, cat in catalog.categories.items():
             expected = n_instances * cat.weight / total_weight
             count = int(expected) + int(rng.random() < expected - int(expected))
@@ -297,6 +319,7 @@ class _Context:
     writer: _Writer
     counts: _Counts
     views: list[CameraView]
+    metadata_only: bool = False
 
 
 @dataclass(frozen=True)
@@ -453,7 +476,7 @@ class _SceneWriter:
         return gap
 
     def _lidar(self, k: int, boxes: _Boxes) -> tuple[tuple[str, int], NDArrayI64]:
-        """Scan and write the sweep; count the points in each annotation box."""
+        """Scan and write the sweep (not in metadata-only mode); count the points in each box."""
         lidar = self.ctx.rig.lidar
         ts = int(self.sample_us[k])
         token = self.tok("sample_data", lidar.channel, k)
@@ -465,9 +488,11 @@ class _SceneWriter:
         oids = np.nonzero(self.annotated[:, k] | near_building)[0].astype(np.int64)
         bodies = make_bodies(self.scene, self.templates, k, oids)
         rng = np.random.default_rng([self.ctx.seed, 3, self.idx, k])
-        sweep = cast_sweep(self.pattern, global_SE3_lidar, bodies, self.world, rng)
+        sweep = cast_sweep(self.pattern, global_SE3_lidar, bodies, self.world, rng,
+                           intensity=not self.ctx.metadata_only)
         filename = f"samples/{lidar.channel}/{self.log_name}__{lidar.channel}__{ts}.pcd.bin"
-        self.ctx.writer.write_bytes(filename, sweep.to_bytes())
+        if not self.ctx.metadata_only:
+            self.ctx.writer.write_bytes(filename, sweep.to_bytes())
         if not boxes.objects:
             return (filename, ts), np.zeros(0, dtype=np.int64)
         n_points = count_points_in_boxes(
@@ -483,16 +508,17 @@ class _SceneWriter:
     def _cameras(
         self, k: int, boxes: _Boxes, rng: np.random.Generator
     ) -> tuple[dict[str, tuple[str, int]], NDArrayF64]:
-        """Render and write the six images; the visible fraction of each annotation box."""
+        """Render and write the six images; the visible fraction of each annotation box.
+
+        In metadata-only mode only the id buffers are drawn (the same pixel counts), no image.
+        """
         oids = np.nonzero(self._gap_m(k) <= self.world.render_radius_m)[0].astype(np.int64)
         bodies = make_bodies(self.scene, self.templates, k, oids)
-        s_ego = float(self.scene.ego.s_at(self.times_s[k : k + 1])[0])
-        scenery = make_scenery(
-            bodies,
-            self.scene.sun_dir,
-            self.annotated[oids, k],
-            ground_layer(self.scene.road, s_ego, self.world, self.location),
-        )
+        ground = None
+        if not self.ctx.metadata_only:
+            s_ego = float(self.scene.ego.s_at(self.times_s[k : k + 1])[0])
+            ground = ground_layer(self.scene.road, s_ego, self.world, self.location)
+        scenery = make_scenery(bodies, self.scene.sun_dir, self.annotated[oids, k], ground)
         visible = np.zeros(len(oids), dtype=np.int64)
         unoccluded = np.zeros(len(oids), dtype=np.int64)
         jitter = rng.integers(-CAMERA_JITTER_US, CAMERA_JITTER_US + 1, size=len(self.ctx.views))
@@ -507,7 +533,8 @@ class _SceneWriter:
             visible += result.visible_px
             unoccluded += result.unoccluded_px
             filename = f"samples/{cam.channel}/{self.log_name}__{cam.channel}__{ts}.jpg"
-            self.ctx.writer.write_jpeg(filename, result.image_bgr)
+            if result.image_bgr is not None:
+                self.ctx.writer.write_jpeg(filename, result.image_bgr)
             files[cam.channel] = (filename, ts)
         row_of = {int(oid): i for i, oid in enumerate(oids)}
         fraction = np.zeros(len(boxes.objects))
@@ -638,6 +665,7 @@ class SceneJob:
     location: str
     placements: dict[str, tuple[int, int]]
     samples_per_scene: int
+    metadata_only: bool = False
 
 
 #: Runs the scene jobs (in order or not) and returns their results in job order.
@@ -649,16 +677,19 @@ SceneMap = Callable[
 def write_scene(job: SceneJob) -> dict[str, Any]:
     """Write one scene's sensor files; return its table records, counts and file count.
 
+    With ``job.metadata_only`` no sensor file is written (the records are the same).
     Scenes are independent (generators seeded by (seed, scene), tokens derived from keys), so
     they can be written in any order or process; :func:`generate` concatenates the records in
     scene order, which gives the same tables as writing them one after the other.
     """
     catalog, rig = load_catalog(), load_rig()
-    views = [make_view(cam, catalog.world) for cam in rig.cameras]
+    image = not job.metadata_only
+    views = [make_view(cam, catalog.world, image=image) for cam in rig.cameras]
     counts = _Counts()
     tables = _Tables()
     with _writer(Path(job.dataroot), catalog.world.jpeg_quality) as writer:
-        ctx = _Context(job.seed, catalog, rig, Tokens(job.seed), tables, writer, counts, views)
+        ctx = _Context(job.seed, catalog, rig, Tokens(job.seed), tables, writer, counts, views,
+                       job.metadata_only)
         _SceneWriter(ctx, job.index, job.name, job.split, job.location, job.placements,
                      job.samples_per_scene).write()
         n_files = writer.files
@@ -669,7 +700,9 @@ def write_scene(job: SceneJob) -> dict[str, Any]:
 
 
 def plan_scenes(
-    dataroot: Path, *, scenes: int = 10, samples_per_scene: int = 20, seed: int = 0
+    dataroot: Path, *, scenes: int = 10, samples_per_scene: int = 20, seed: int = 0,
+    metadata_only: bool = False, val_scenes: int | None = None,
+    instances_per_scene: int | None = None,
 ) -> tuple[str, list[SceneJob]]:
     """The nuScenes version and the scene jobs of a world (see :func:`generate`)."""
     if scenes < 1:
@@ -678,19 +711,22 @@ def plan_scenes(
         raise ValueError(f"samples_per_scene: expected >= 1, got {samples_per_scene}")
     if seed < 0:
         raise ValueError(f"seed: expected >= 0, got {seed}")
+    if instances_per_scene is not None and instances_per_scene < 1:
+        raise ValueError(f"instances_per_scene: expected >= 1, got {instances_per_scene}")
     catalog = load_catalog()
     rng = np.random.default_rng([seed, 0])
-    version, chosen = choose_scenes(rng, scenes, _load_splits())
+    version, chosen = choose_scenes(rng, scenes, _load_splits(), val_scenes)
     location_names = list(catalog.world.locations)
     probs = np.array([catalog.world.locations[n] for n in location_names])
     locations = [
         location_names[int(i)]
         for i in rng.choice(len(location_names), size=len(chosen), p=probs / probs.sum())
     ]
-    allocation = allocate_instances(rng, catalog, [split for _, split in chosen])
+    allocation = allocate_instances(rng, catalog, [split for _, split in chosen],
+                                    instances_per_scene)
     jobs = [
         SceneJob(str(dataroot), seed, i, name, split, locations[i], allocation[i],
-                 samples_per_scene)
+                 samples_per_scene, metadata_only)
         for i, (name, split) in enumerate(chosen)
     ]
     return version, jobs
@@ -709,7 +745,8 @@ def _merge_counts(counts: _Counts, part: dict[str, Any]) -> None:
 
 def generate(
     dataroot: Path, *, scenes: int = 10, samples_per_scene: int = 20, seed: int = 0,
-    scene_map: SceneMap | None = None, resume: bool = False,
+    scene_map: SceneMap | None = None, resume: bool = False, metadata_only: bool = False,
+    val_scenes: int | None = None, instances_per_scene: int | None = None,
 ) -> dict[str, Any]:
     """Write a synthetic nuScenes-format dataset.
 
@@ -724,20 +761,28 @@ def generate(
             processes sharing ``dataroot``, or returning results staged by an earlier run.
         resume: ``dataroot`` is a staging folder with scenes already written (by
             :func:`write_scene`): keep its files.
+        metadata_only: write the tables, maps and summary only, no sensor files (no
+            ``.pcd.bin``, no ``.jpg``); the tables are byte-identical to the full world's.
+        val_scenes: how many scenes are val scenes (default: see :func:`choose_scenes`).
+        instances_per_scene: the mean number of tracked objects per scene (default: the
+            catalog's, 32); annotations per sample grow with it.
 
     Returns:
         The summary also written to ``DATAROOT/lt3d_synth.json``: ``simulated: true``, the seed
-        and parameters, the nuScenes version, per-table record counts, per-category instance and
-        annotation counts overall and per split, and the rig's provenance.
+        and parameters (``metadata_only`` among them), the nuScenes version, per-table record
+        counts, per-category instance and annotation counts overall and per split, and the
+        rig's provenance.
 
     Raises:
-        ValueError: a non-positive size or a negative seed.
+        ValueError: a non-positive size or ``instances_per_scene``, a negative seed or an
+            impossible ``val_scenes``.
         FileExistsError: ``dataroot`` holds files that are not a synthetic world.
     """
     started = time.perf_counter()
     dataroot = Path(dataroot)
     version, jobs = plan_scenes(dataroot, scenes=scenes, samples_per_scene=samples_per_scene,
-                                seed=seed)
+                                seed=seed, metadata_only=metadata_only, val_scenes=val_scenes,
+                                instances_per_scene=instances_per_scene)
     catalog, rig = load_catalog(), load_rig()
     chosen = [(j.name, j.split) for j in jobs]
     if not resume:
@@ -752,9 +797,8 @@ def generate(
             tables.records[name].extend(records)
         _merge_counts(counts, part["counts"])
         n_files += int(part["files"])
-    views = [make_view(cam, catalog.world) for cam in rig.cameras]
     with _writer(dataroot, catalog.world.jpeg_quality) as writer:
-        ctx = _Context(seed, catalog, rig, tokens, tables, writer, counts, views)
+        ctx = _Context(seed, catalog, rig, tokens, tables, writer, counts, [], metadata_only)
         logs_by_location: dict[str, list[str]] = {}
         for i, job in enumerate(jobs):
             logs_by_location.setdefault(job.location, []).append(tokens("log", i))
@@ -765,9 +809,8 @@ def generate(
     for name in TABLES:
         text = json.dumps(tables.records[name], indent=0)
         (table_dir / f"{name}.json").write_text(text + "\n")
-    summary = _summary(
-        seed, version, scenes, samples_per_scene, chosen, catalog, rig, tables, counts, n_files
-    )
+    summary = _summary(seed, version, scenes, samples_per_scene, chosen, catalog, rig, tables,
+                       counts, n_files, metadata_only, val_scenes, instances_per_scene)
     (dataroot / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     logger.info(
         "synthetic %s world written to %s in %.1f s",
@@ -789,6 +832,9 @@ def _summary(
     tables: _Tables,
     counts: _Counts,
     n_files: int,
+    metadata_only: bool = False,
+    val_scenes: int | None = None,
+    instances_per_scene: int | None = None,
 ) -> dict[str, Any]:
     names = list(catalog.categories)
 
@@ -815,10 +861,12 @@ def _summary(
         "parameters": {
             "scenes": scenes,
             "samples_per_scene": samples_per_scene,
-            "instances_per_scene": catalog.world.instances_per_scene,
+            "instances_per_scene": instances_per_scene or catalog.world.instances_per_scene,
             "keyframe_interval_us": catalog.world.keyframe_interval_us,
             "keyframes_only": True,
             "radar": False,
+            "metadata_only": metadata_only,
+            **({"val_scenes": val_scenes} if val_scenes is not None else {}),
         },
         "rig_provenance": rig.provenance,
         "counts": {

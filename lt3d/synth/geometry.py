@@ -155,8 +155,11 @@ def ray_box_entry(
     t_lo = np.fmin(t1, t2)
     t_hi = np.fmax(t1, t2)
     # A direction component of 0 gives nan (0 * inf) only when the origin lies on a slab face.
-    t_enter = np.max(np.nan_to_num(t_lo, nan=-np.inf), axis=1)
-    t_exit = np.min(np.nan_to_num(t_hi, nan=np.inf), axis=1)
+    t_lo = np.nan_to_num(t_lo, nan=-np.inf)
+    t_hi = np.nan_to_num(t_hi, nan=np.inf)
+    # Column by column (the same values as max / min over axis 1, faster on (K, 3) arrays).
+    t_enter = np.maximum(np.maximum(t_lo[:, 0], t_lo[:, 1]), t_lo[:, 2])
+    t_exit = np.minimum(np.minimum(t_hi[:, 0], t_hi[:, 1]), t_hi[:, 2])
     hit = (t_enter <= t_exit) & (t_enter > 0.0)
     return np.where(hit, t_enter, np.inf)
 

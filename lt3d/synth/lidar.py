@@ -161,6 +161,8 @@ def cast_sweep(
     bodies: Bodies,
     world: WorldParams,
     rng: np.random.Generator,
+    *,
+    intensity: bool = True,
 ) -> Sweep:
     """Scan the bodies and the ground plane z = 0.
 
@@ -170,6 +172,9 @@ def cast_sweep(
         bodies: the solid parts to scan (global frame).
         world: LiDAR range and noise parameters.
         rng: generator for range noise and intensities (a fixed number of draws per sweep).
+        intensity: compute the intensities; without them (``lt3d synth --metadata-only``, where
+            only the points are counted) they are 0 and the generator draws the range noise
+            only, which comes first, so the points are the same.
 
     Returns:
         The sweep; only rays with a hit within the maximum range give a point. Ground returns
@@ -181,8 +186,6 @@ def cast_sweep(
     origin = global_SE3_lidar.translation
     lidar_SE3_global = global_SE3_lidar.inverse()
     range_noise = rng.standard_normal(n_rays)
-    gain = rng.uniform(0.75, 1.25, n_rays)
-    ground_intensity = rng.gamma(2.0, 4.0, n_rays)
 
     t_obj = np.full(n_rays, np.inf)
     hit_obj = np.full(n_rays, -1, dtype=np.int64)
@@ -203,8 +206,9 @@ def cast_sweep(
             hit = np.isfinite(t)
             p, r, t = p[hit], r[hit], t[hit]
             np.minimum.at(t_obj, r, t)
-            win = t == t_obj[r]
-            hit_obj[r[win]] = bodies.part_obj[p[win]]
+            if intensity:
+                win = t == t_obj[r]
+                hit_obj[r[win]] = bodies.part_obj[p[win]]
     with np.errstate(divide="ignore"):
         t_ground = np.where(dirs[:, 2] < -1e-9, -origin[2] / dirs[:, 2], np.inf)
     is_obj = t_obj <= t_ground
@@ -217,10 +221,14 @@ def cast_sweep(
     )
     noise_ground = np.clip(range_noise * 1.5 * world.lidar_range_noise_m, -0.05, 0.05)
     t_hit = t_hit + np.where(is_obj, noise_obj, noise_ground)
-    refl = np.zeros(n_rays)
-    has_obj = hit_obj >= 0
-    refl[has_obj] = bodies.reflectivity[hit_obj[has_obj]]
-    intensity = np.where(is_obj, refl * gain, ground_intensity)
+    values = np.zeros(n_rays)
+    if intensity:
+        gain = rng.uniform(0.75, 1.25, n_rays)
+        ground_intensity = rng.gamma(2.0, 4.0, n_rays)
+        refl = np.zeros(n_rays)
+        has_obj = hit_obj >= 0
+        refl[has_obj] = bodies.reflectivity[hit_obj[has_obj]]
+        values = np.where(is_obj, refl * gain, ground_intensity)
 
     rays = np.nonzero(keep)[0]
     points = dirs[rays] * t_hit[rays, None] + origin
@@ -231,7 +239,7 @@ def cast_sweep(
     points_lidar = pattern.dirs_lidar[rays] * t_hit[rays, None]
     return Sweep(
         points_lidar=points_lidar.astype(np.float32),
-        intensity=np.clip(np.round(intensity[rays]), 0.0, 255.0).astype(np.float32),
+        intensity=np.clip(np.round(values[rays]), 0.0, 255.0).astype(np.float32),
         ring=(rays % pattern.n_beams).astype(np.int64),
         column=(rays // pattern.n_beams).astype(np.int64),
     )
@@ -269,9 +277,8 @@ def _near_footprints(
     )
     for i in range(len(bodies.oid)):
         for sl in _column_slices(columns, int(first[i]), int(count[i]), pattern.n_columns):
-            local = (points_global[sl] - bodies.centre_m[i]) @ bodies.rotation[i]
-            inside = np.all(np.abs(local[:, :2]) <= grown[i, :2], axis=1)
-            near[sl] |= inside
+            local = np.abs((points_global[sl] - bodies.centre_m[i]) @ bodies.rotation[i])
+            near[sl] |= (local[:, 0] <= grown[i, 0]) & (local[:, 1] <= grown[i, 1])
     return near
 
 
@@ -308,6 +315,8 @@ def count_points_in_boxes(
     )
     for i in range(len(centres)):
         for sl in _column_slices(sweep.column, int(first[i]), int(count[i]), pattern.n_columns):
-            local = (points[sl] - centres[i]) @ rotations[i]
-            counts[i] += int(np.count_nonzero(np.all(np.abs(local) <= half[i], axis=1)))
+            local = np.abs((points[sl] - centres[i]) @ rotations[i])
+            hx, hy, hz = half[i]
+            counts[i] += int(np.count_nonzero(
+                (local[:, 0] <= hx) & (local[:, 1] <= hy) & (local[:, 2] <= hz)))
     return counts

@@ -64,15 +64,17 @@ def test_dask_two_workers_same_bytes(reference: Path, tmp_path: Path) -> None:
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                       dashboard_address=None) as cluster, Client(cluster) as client:
         run_id = benchmark_flow(config=str(_config(tmp_path)), store=str(store.resolve()),
-                                dask_address=cluster.scheduler_address)
+                                dask_address=cluster.scheduler_address, workers=2)
         pids = set(client.run(lambda: __import__("os").getpid()).values())
     assert len(pids) == 2
     info = Registry(store).run(run_id)
     assert info["status"] == "completed"
     assert artifact_digests(store) == artifact_digests(reference)
-    # the scenes of detection and fusion ran as their own tasks (on the workers)
+    # the scenes of detection and fusion ran as their own tasks (on the workers), in batches
+    # of about 4 per worker: 10 scenes on 2 workers -> 5 tasks of 2 scenes
     scenes = Store(store).open_dataset("small").read("scenes").column("scene_token")
     val = [t for t in _task_runs_named("detect:lidar:mini_val: ") if not t.endswith("scenes")]
     assert 0 < len(val) < len(scenes)  # the mini_val scenes, one task each
     assert _task_runs_named("fuse:mmlf: ")
-    assert len(_task_runs_named("ingest: scene-")) == len(scenes)  # the world, scene by scene
+    world = _task_runs_named("ingest: scene-")
+    assert len(world) == 5 and all(t.endswith(" +1") for t in world)

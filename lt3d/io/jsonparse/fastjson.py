@@ -16,6 +16,13 @@ Memory stays bounded: the parser pauses every few MiB at a box boundary, and the
 mapping already consumed are released (``MADV_DONTNEED``); the output arrays are allocated for
 an upper bound of the box count, but only the pages written become resident.
 
+A large file (from 64 MiB) is parsed in segments, one thread each (the compiled parser releases
+the GIL), up to the CPUs available: each segment after the first starts at what looks like a
+sample key of ``results``, and is kept only if the segment before it, parsing the true document,
+stops exactly there in that state; the join renumbers rows, keys and names as one run does.
+Whatever the cuts, the arrays (and whether the file is refused) are those of one run from the
+start (:func:`_read_arrays`).
+
 Values as Python's ``json`` + ``float()`` see them: ``NaN``/``Infinity`` literals, integers
 (``-0`` is ``0.0``); a ``null`` in a vector is NaN and counted (:attr:`SubmissionArrays.nulls`:
 the reader's rules refuse it, naming the box). The rare boxes with a number the fast algorithm
@@ -46,13 +53,14 @@ from __future__ import annotations
 import json
 import mmap
 import os
+import re
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from numba import njit
 
 from lt3d.io.jsonparse.floatparse import (
     EXACT_NEEDED,
@@ -68,6 +76,7 @@ from lt3d.io.jsonparse.floatparse import (
     store_i64,
     table_addresses,
 )
+from lt3d.jit import njit
 from lt3d.typing import NDArrayF64, NDArrayI32, NDArrayI64
 
 #: Box columns of :attr:`RawSubmission.boxes` (the CSV layout of earlier versions).
@@ -890,16 +899,169 @@ def _addresses(*arrays: np.ndarray) -> list[int]:
     return [int(arr.ctypes.data) for arr in arrays]
 
 
+class _Segment:
+    """One run of the state machine from byte ``start``, with its own state and buffers.
+
+    The whole file is one segment started in state ``_S_DOC``. A large file is also cut into
+    segments that start at a sample key of ``results`` (state ``_S_RES_KEY``, after the comma)
+    and run in threads (:func:`_read_arrays`): such a segment's box rows, keys and name codes
+    are its own, renumbered when the segments are joined.
+    """
+
+    def __init__(self, start: int, state: int, first: int, box_rows: int) -> None:
+        st = np.zeros(_NSTATE, dtype=np.int64)
+        st[_POS], st[_STATE], st[_FIRST] = start, state, first
+        st[_META0] = -1
+        st[_META1] = -1
+        st[_NNAMES] = 1
+        if state == _S_RES_KEY:
+            st[_NRES] = 1  # inside results: another results key is an error, as in one run
+        self.st = st
+        self.names = np.zeros((_MAX_NAMES, 2), dtype=np.int64)
+        self.htab = np.full(_HASH_SIZE, -1, dtype=np.int32)
+        self.htab[_FNV_BASIS & (_HASH_SIZE - 1)] = 0  # name code 0 is '' (a missing name)
+        self.keys = np.empty((_KEY_CAP, 3), dtype=np.int64)
+        self.exact = np.empty((_EXACT_CAP, 3), dtype=np.int64)
+        # An upper bound of the box count (grown if not): only the pages written are resident.
+        self.vals = np.empty((box_rows, _NCOL))
+        self.ints = np.empty((box_rows, 3), dtype=np.int32)
+        self.sample_keys: list[str] = []
+        self.name_list: list[str] = []
+        self.meta_text = b""
+        self.n_exact = 0
+        self.code = _PAUSED
+        self.error = ""
+        self.exc: BaseException | None = None  # what a run in a thread raised
+
+    @property
+    def pos(self) -> int:
+        return int(self.st[_POS])
+
+    def at_key(self, pos: int) -> bool:
+        """Whether this run stopped right at the sample key that starts at ``pos``."""
+        st = self.st
+        return (self.code == _PAUSED and int(st[_POS]) == pos and int(st[_STATE]) == _S_RES_KEY
+                and int(st[_FIRST]) == 0)
+
+    def run_caught(self, mm: mmap.mmap, addr: int, n: int, stop: int, tab: int,
+                   p10: int) -> None:
+        """:meth:`run` in a thread: what it raises is kept in :attr:`exc` for the caller."""
+        try:
+            self.run(mm, addr, n, stop, tab, p10)
+        except BaseException as exc:  # re-raised by the thread that joins
+            self.exc = exc
+
+    def run(self, mm: mmap.mmap, addr: int, n: int, stop: int, tab: int, p10: int) -> None:
+        """Parse until the document's end, an error, or the first pause point at ``stop``.
+
+        Every ``_PAUSE`` bytes it reads what refers back to the bytes (keys, names, the boxes
+        to convert exactly, ``meta``) and releases the pages behind it. Sets :attr:`code`
+        (``_DONE``, ``_PAUSED`` or a negative error code) and :attr:`error`.
+        """
+        st = self.st
+        page = mmap.PAGESIZE
+        released = (self.pos // page) * page
+        while True:
+            st[_CAP_BOXES] = self.vals.shape[0]
+            st[_CAP_KEYS] = self.keys.shape[0]
+            st[_CAP_EXACT] = self.exact.shape[0]
+            st[_CAP_NAMES] = self.names.shape[0]
+            a_st, a_vals, a_ints, a_keys, a_exact, a_names, a_htab = _addresses(
+                st, self.vals, self.ints, self.keys, self.exact, self.names, self.htab)
+            limit = min(int(st[_POS]) + _PAUSE, stop)
+            code = _parse(addr, n, limit, a_st, a_vals, a_ints, a_keys, a_exact, a_names,
+                          a_htab, tab, p10)
+            if code < 0:
+                self.code = code
+                self.error = (f"{_MESSAGES.get(code, 'error')} (code {code}, "
+                              f"byte {int(st[_ERRPOS])})")
+                return
+            # Read what refers back to the bytes while their pages are still mapped.
+            for s, e, fl in self.keys[len(self.sample_keys) : int(st[_NKEYS])].tolist():
+                piece = mm[s:e]
+                try:
+                    key = json.loads(b'"' + piece + b'"') if fl & 1 else piece.decode()
+                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                    self.code, self.error = -1, f"sample key: {exc}"
+                    return
+                self.sample_keys.append(key)
+            for s, ln in self.names[len(self.name_list) : int(st[_NNAMES])].tolist():
+                self.name_list.append(mm[s : s + ln].decode())
+            for row, s, e in self.exact[self.n_exact : int(st[_NFB])].tolist():
+                try:
+                    self.vals[row] = _exact_values(json.loads(mm[s:e]))
+                except FastPathError as exc:
+                    self.code, self.error = -5, str(exc)
+                    return
+            self.n_exact = int(st[_NFB])
+            if st[_META0] >= 0 and not self.meta_text:
+                self.meta_text = mm[int(st[_META0]) : int(st[_META1])]
+            if code == _DONE:
+                self.code = _DONE
+                return
+            if code == _FULL_BOXES:
+                self.vals = _grown(self.vals, int(st[_NBOX]))
+                self.ints = _grown(self.ints, int(st[_NBOX]))
+            elif code == _FULL_KEYS:
+                self.keys = _grown(self.keys, int(st[_NKEYS]))
+            elif code == _FULL_EXACT:  # all read above: start the list again
+                self.n_exact = 0
+                st[_NFB] = 0
+            done = (int(st[_POS]) // page) * page
+            if done > released and hasattr(mmap, "MADV_DONTNEED"):
+                mm.madvise(mmap.MADV_DONTNEED, released, done - released)
+                released = done
+            if code == _PAUSED and int(st[_POS]) >= stop:
+                self.code = _PAUSED
+                return
+
+
+#: Files from this size on are parsed in several threads (one segment each).
+_PARALLEL_MIN_BYTES = 64 << 20
+#: At most this many segments (and threads); fewer where fewer CPUs are available.
+_MAX_SEGMENTS = 4
+#: Where a segment may start: the end of a sample's box list, a comma, the next key's quote.
+_CUT = re.compile(rb"\}\s*\]\s*,\s*\"")
+_CUT_WINDOW = 1 << 20  # bytes searched for a cut after each target position
+
+
+def _segments_wanted(n: int) -> int:
+    if n < _PARALLEL_MIN_BYTES:
+        return 1
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(_MAX_SEGMENTS, cpus, n // max(1, _PARALLEL_MIN_BYTES // 2)))
+
+
+def _cuts(mm: mmap.mmap, n: int, k: int) -> list[int]:
+    """Up to ``k - 1`` increasing byte positions where a segment may start.
+
+    Each is the quote of what looks like a key of ``results`` right after a sample's list: only
+    a guess (see :func:`_read_arrays`).
+    """
+    cuts: list[int] = []
+    for j in range(1, k):
+        lo = max(n * j // k, cuts[-1] + 1 if cuts else 0)
+        m = _CUT.search(mm, lo, min(n, lo + _CUT_WINDOW))
+        if m is not None:
+            cuts.append(m.end() - 1)
+    return cuts
+
+
 def _read_arrays(path: Path) -> tuple[SubmissionArrays, bool]:
-    st = np.zeros(_NSTATE, dtype=np.int64)
-    st[_META0] = -1
-    st[_META1] = -1
-    names = np.zeros((_MAX_NAMES, 2), dtype=np.int64)
-    htab = np.full(_HASH_SIZE, -1, dtype=np.int32)
-    htab[_FNV_BASIS & (_HASH_SIZE - 1)] = 0  # name code 0 is '' (a missing attribute_name)
-    st[_NNAMES] = 1
-    keys = np.empty((_KEY_CAP, 3), dtype=np.int64)
-    exact = np.empty((_EXACT_CAP, 3), dtype=np.int64)
+    """Parse the file; a large one in several threads, with the result of one run.
+
+    A large file is cut at positions that look like the start of a sample key in ``results``
+    (:func:`_cuts`); a segment from each cut runs in a thread while the first runs from the
+    document's start. A guess is kept only if the segment before it, parsing the true document,
+    stops exactly there, in the state "a sample key after a comma" (the state a run from the
+    start has at that byte; nothing a segment parses depends on what came before, except the
+    numbering of rows, keys and names, which the join renumbers in file order). At the first
+    wrong guess the segment before it goes on alone to the end. So the arrays, and whether the
+    file is refused, are those of one run from the start.
+    """
     tab, p10 = table_addresses()
     with path.open("rb") as f:
         size = os.fstat(f.fileno()).st_size
@@ -908,80 +1070,88 @@ def _read_arrays(path: Path) -> tuple[SubmissionArrays, bool]:
         mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
     try:
         n = len(mm)
-        # An upper bound of the box count (grown if not): only the pages written become resident.
-        vals = np.empty((n // _MIN_BOX_BYTES + 16, _NCOL))
-        ints = np.empty((n // _MIN_BOX_BYTES + 16, 3), dtype=np.int32)
         if hasattr(mmap, "MADV_SEQUENTIAL"):
             mm.madvise(mmap.MADV_SEQUENTIAL)
         view = np.frombuffer(mm, dtype=np.uint8)
         addr = int(view.ctypes.data)
-        released = 0
-        page = mmap.PAGESIZE
-        sample_keys: list[str] = []
-        name_list: list[str] = []
-        meta_text = b""
-        n_exact = 0
         try:
-            while True:
-                st[_CAP_BOXES] = vals.shape[0]
-                st[_CAP_KEYS] = keys.shape[0]
-                st[_CAP_EXACT] = exact.shape[0]
-                st[_CAP_NAMES] = names.shape[0]
-                a_st, a_vals, a_ints, a_keys, a_exact, a_names, a_htab = _addresses(
-                    st, vals, ints, keys, exact, names, htab)
-                code = _parse(addr, n, int(st[_POS]) + _PAUSE, a_st, a_vals, a_ints, a_keys,
-                              a_exact, a_names, a_htab, tab, p10)
-                if code < 0:
-                    raise FastPathError(
-                        f"{_MESSAGES.get(code, 'error')} (code {code}, byte {int(st[_ERRPOS])})"
-                    )
-                # Read what refers back to the bytes while their pages are still mapped.
-                for s, e, fl in keys[len(sample_keys) : int(st[_NKEYS])].tolist():
-                    piece = mm[s:e]
-                    try:
-                        key = json.loads(b'"' + piece + b'"') if fl & 1 else piece.decode()
-                    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                        raise FastPathError(f"sample key: {exc}") from None
-                    sample_keys.append(key)
-                for s, ln in names[len(name_list) : int(st[_NNAMES])].tolist():
-                    name_list.append(mm[s : s + ln].decode())
-                for row, s, e in exact[n_exact : int(st[_NFB])].tolist():
-                    vals[row] = _exact_values(json.loads(mm[s:e]))
-                n_exact = int(st[_NFB])
-                if st[_META0] >= 0 and not meta_text:
-                    meta_text = mm[int(st[_META0]) : int(st[_META1])]
-                if code == _DONE:
+            cuts = _cuts(mm, n, _segments_wanted(n))
+            stops = [*cuts, n + 1]
+            head = _Segment(0, _S_DOC, 1, n // _MIN_BOX_BYTES + 16)
+            rest = [_Segment(c, _S_RES_KEY, 0, (stop - c) // _MIN_BOX_BYTES + 16)
+                    for c, stop in zip(cuts, stops[1:], strict=True)]
+            threads = [threading.Thread(target=seg.run_caught, args=(mm, addr, n, stop, tab, p10),
+                                        name=f"lt3d-json-{i + 1}", daemon=True)
+                       for i, (seg, stop) in enumerate(zip(rest, stops[1:], strict=True))]
+            for t in threads:
+                t.start()
+            try:
+                head.run(mm, addr, n, stops[0], tab, p10)
+            finally:
+                for t in threads:  # the mapping stays open until every thread is done
+                    t.join()
+            chain = [head]
+            for cut, seg in zip(cuts, rest, strict=True):
+                if not chain[-1].at_key(cut):
                     break
-                if code == _FULL_BOXES:
-                    vals = _grown(vals, int(st[_NBOX]))
-                    ints = _grown(ints, int(st[_NBOX]))
-                elif code == _FULL_KEYS:
-                    keys = _grown(keys, int(st[_NKEYS]))
-                elif code == _FULL_EXACT:  # all read above: start the list again
-                    n_exact = 0
-                    st[_NFB] = 0
-                done = (int(st[_POS]) // page) * page
-                if done > released and hasattr(mmap, "MADV_DONTNEED"):
-                    mm.madvise(mmap.MADV_DONTNEED, released, done - released)
-                    released = done
+                chain.append(seg)
+            last = chain[-1]
+            if last.code == _PAUSED:  # a wrong guess after it (or none): it goes on alone
+                last.run(mm, addr, n, n + 1, tab, p10)
+            for seg in chain:
+                if seg.exc is not None:
+                    raise seg.exc
+                if seg.code < 0:
+                    raise FastPathError(seg.error)
         finally:
             del view
-        nb = int(st[_NBOX])
-        meta: Any = None
-        if meta_text:
-            try:
-                meta = json.loads(meta_text)
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise FastPathError(f"meta: {exc}") from None
+        arrays, has_results = _joined(chain)
     finally:
         mm.close()
-    vals = vals[:nb]
-    ints = ints[:nb]
+    return arrays, has_results
+
+
+def _joined(chain: list[_Segment]) -> tuple[SubmissionArrays, bool]:
+    """The arrays of consecutive segments, numbered as one run from the start numbers them."""
+    head = chain[0]
+    metas = [seg.meta_text for seg in chain if seg.st[_META0] >= 0]
+    if len(metas) > 1:
+        raise FastPathError(_MESSAGES[-13])
+    meta: Any = None
+    if metas:
+        try:
+            meta = json.loads(metas[0])
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise FastPathError(f"meta: {exc}") from None
+    total = sum(int(seg.st[_NBOX]) for seg in chain)
+    vals, ints = head.vals, head.ints
+    while vals.shape[0] < total:  # pragma: no cover - the head has room for the whole file
+        vals, ints = _grown(vals, int(head.st[_NBOX])), _grown(ints, int(head.st[_NBOX]))
+    sample_keys = list(head.sample_keys)
+    names = list(head.name_list)
+    code_of = {name: code for code, name in enumerate(names)}
+    row = int(head.st[_NBOX])
+    for seg in chain[1:]:
+        nb = int(seg.st[_NBOX])
+        codes = np.array([code_of.setdefault(name, len(code_of)) for name in seg.name_list],
+                         dtype=np.int32)
+        if len(code_of) > _MAX_NAMES:
+            raise FastPathError(_MESSAGES[-8])
+        names = list(code_of)
+        vals[row : row + nb] = seg.vals[:nb]
+        part = seg.ints[:nb]
+        ints[row : row + nb, 0] = codes[part[:, 0]]
+        ints[row : row + nb, 1] = codes[part[:, 1]]
+        ints[row : row + nb, 2] = part[:, 2] + len(sample_keys)
+        sample_keys += seg.sample_keys
+        row += nb
+        seg.vals = np.empty((0, _NCOL))  # freed now, not when the chain goes
+        seg.ints = np.empty((0, 3), dtype=np.int32)
     arrays = SubmissionArrays.from_rows(
-        meta, sample_keys, vals, ints, name_list, has_meta=bool(st[_META0] >= 0),
-        nulls=int(st[_NNULL]),
+        meta, sample_keys, vals[:total], ints[:total], names,
+        has_meta=bool(metas), nulls=sum(int(seg.st[_NNULL]) for seg in chain),
     )
-    return arrays, bool(st[_NRES] > 0)
+    return arrays, bool(head.st[_NRES] > 0)
 
 
 def read_submission_arrays(path: str | Path) -> SubmissionArrays:

@@ -26,10 +26,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from llvmlite import ir
-from numba import njit, types
+from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from lt3d.jit import njit
 from lt3d.typing import NDArrayF64, NDArrayI64
 
 _SMALLEST_Q = -342
@@ -49,17 +50,15 @@ def _power_of_five_table() -> np.ndarray:
     for q in range(_SMALLEST_Q, _LARGEST_Q + 1):
         if q >= 0:
             v = 5**q
-            while v < (1 << 127):
-                v <<= 1
-            while v >= (1 << 128):
-                v >>= 1
+            if v.bit_length() < 128:  # shifted left until the top bit is bit 127
+                v <<= 128 - v.bit_length()
         else:
             p5 = 5**-q
             z = p5.bit_length()
             b = 2 * z + 128 if q < -27 else z + 127
             v = (1 << b) // p5 + 1
-            while v >= (1 << 128):
-                v >>= 1
+        if v.bit_length() > 128:  # shifted right (truncated) until it fits 128 bits
+            v >>= v.bit_length() - 128
         rows.append((v >> 64, v & ((1 << 64) - 1)))
     return np.ascontiguousarray(np.array(rows, dtype=np.uint64))
 

@@ -136,3 +136,29 @@ def test_evaluate_2d_perfect_and_simulated(world: Path) -> None:
                             "--store", str(world), "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert json.loads(out.read_text())["map"] == pytest.approx(sim.map)
+
+
+def test_load_scene_equals_filtering_each_table(world: Path) -> None:
+    """The grouped read gives, per scene, the rows (and order) of filtering every table."""
+    import pyarrow.compute as pc
+
+    ds = Store(world).open_dataset("w")
+    samples, ann, sensors = ds.read("samples"), ds.read("annotations"), ds.read("sensors")
+    scenes = ds.read("scenes").column("scene_token").to_pylist()
+    assert len(scenes) == 10
+    for scene in scenes:
+        got = load_scene(ds, scene)
+        want_s = samples.filter(pc.field("scene_token") == scene).sort_by("sample_index")
+        tokens = want_s.column("sample_token")
+        want_a = ann.filter(pc.field("scene_token") == scene)
+        want_c = sensors.filter((pc.field("modality") == "camera")
+                                & pc.field("sample_token").isin(tokens))
+        assert got.samples.equals(want_s)
+        assert got.annotations.drop_columns(["_sample", "ego_dist_m"]).equals(want_a)
+        assert got.cameras.drop_columns(["_sample"]).equals(want_c)
+        assert got.cameras.num_rows == 6 * want_s.num_rows
+        pos = got.annotations.column("_sample").to_numpy(zero_copy_only=False)
+        assert (np.asarray(want_s.column("sample_token").to_pylist(), dtype=object)[pos]
+                == np.asarray(want_a.column("sample_token").to_pylist(), dtype=object)).all()
+    none = load_scene(ds, "no-such-scene")
+    assert none.samples.num_rows == none.annotations.num_rows == none.cameras.num_rows == 0

@@ -306,3 +306,12 @@ def test_columns_table_keeps_the_earlier_layout(tmp_path: Path) -> None:
     vx = raw.boxes.column("vx")
     assert vx.null_count == sum(math.isnan(v[10]) for v in exp["vals"])
     assert raw.boxes.column("detection_name").to_pylist() == exp["name"]
+
+
+def test_segmented_reads_of_mutated_and_truncated_documents(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           ) -> None:
+    """The same soundness, the file parsed in three segments (threads) whatever its size."""
+    monkeypatch.setattr(fastjson, "_segments_wanted", lambda n: 3)
+    test_every_truncation_is_refused(tmp_path)
+    test_mutated_documents_are_read_as_json_reads_them_or_refused(tmp_path)
