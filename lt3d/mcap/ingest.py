@@ -218,44 +218,64 @@ def files_digest(files: TMapping[str, tuple[int, int, str]]) -> str:
 class _Files:
     """Sensor files written, and hashed from the bytes written, by one worker thread.
 
-    At most :attr:`MAX_PENDING` files wait (bounded memory); both the write and SHA-256 release
-    the GIL, so they overlap the decoding of the next messages. :meth:`flush` waits for every
-    file and returns ``relative path -> (bytes, mtime_ns, sha256)``.
+    Files are handed over in batches (:meth:`write` queues, :meth:`submit` hands the queue to
+    the worker: the pass does after each chunk); at most :attr:`MAX_PENDING` batches wait
+    (bounded memory). Both the write and SHA-256 release the GIL, so they overlap the decoding
+    of the next messages. :meth:`flush` waits for every file and returns ``relative path ->
+    (bytes, mtime_ns, sha256)``.
     """
 
-    MAX_PENDING = 8
+    MAX_PENDING = 4
+    #: A batch is handed over at this many files at the latest.
+    MAX_BATCH = 64
 
     def __init__(self, root: Path) -> None:
         self.root = str(root)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lt3d-mcap-files")
-        self._pending: deque[Future[tuple[str, int, int, str]]] = deque()
+        self._pending: deque[Future[list[tuple[str, int, int, str]]]] = deque()
+        self._batch: list[tuple[str, str, Any]] = []
         self.written: dict[str, tuple[int, int, str]] = {}
         self._dirs: set[str] = set()
 
     def write(self, rel: str, data: Any) -> None:
-        """Write ``data`` (bytes or a C-contiguous array) to ``root / rel``."""
+        """Queue ``data`` (bytes or a C-contiguous array) for ``root / rel``."""
         path = os.path.join(self.root, rel)
         folder = os.path.dirname(path)
         if folder not in self._dirs:
             os.makedirs(folder, exist_ok=True)
             self._dirs.add(folder)
+        self._batch.append((path, rel, data))
+        if len(self._batch) >= self.MAX_BATCH:
+            self.submit()
+
+    def submit(self) -> None:
+        """Hand the queued files to the worker (waiting while too many batches wait)."""
+        if not self._batch:
+            return
         while len(self._pending) >= self.MAX_PENDING:
             self._collect(self._pending.popleft())
-        self._pending.append(self._pool.submit(_write_file, path, rel, data))
+        self._pending.append(self._pool.submit(_write_files, self._batch))
+        self._batch = []
 
-    def _collect(self, fut: Future[tuple[str, int, int, str]]) -> None:
-        rel, size, mtime, sha = fut.result()
-        self.written[rel] = (size, mtime, sha)
+    def _collect(self, fut: Future[list[tuple[str, int, int, str]]]) -> None:
+        for rel, size, mtime, sha in fut.result():
+            self.written[rel] = (size, mtime, sha)
 
     def flush(self) -> dict[str, tuple[int, int, str]]:
-        """Wait for every file; their sizes, modification times and digests."""
+        """Write every queued file, wait for them; their sizes, modification times, digests."""
+        self.submit()
         while self._pending:
             self._collect(self._pending.popleft())
         return self.written
 
     def close(self) -> None:
         """Stop the worker (files not yet written are dropped: on an error)."""
+        self._batch = []
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _write_files(batch: list[tuple[str, str, Any]]) -> list[tuple[str, int, int, str]]:
+    return [_write_file(path, rel, data) for path, rel, data in batch]
 
 
 def _write_file(path: str, rel: str, data: Any) -> tuple[str, int, int, str]:
@@ -902,6 +922,7 @@ class _Pass:
                     self._message(cid, t, payload if cid in self.protobuf else bytes(payload),
                                   (rank << 32) | off, decoders)
                 del data
+                self.files.submit()  # the chunk's files, in one batch
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
