@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from lt3d.io.groups import RowGroups, group_rows
+from lt3d.io.groups import RowGroups, group_by_sample_scene, group_rows
 from lt3d.io.store import Dataset
 
 
@@ -59,11 +59,9 @@ def _scene_tables(dataset: Dataset) -> _SceneTables:
     annotations = dataset.read("annotations")
     sensors = dataset.read("sensors")
     cams = sensors.filter(pc.field("modality") == "camera")
-    at = pc.index_in(cams.column("sample_token"), value_set=samples.column("sample_token"))
-    cam_scene = pc.take(samples.column("scene_token"), at)
     tables = _SceneTables(key, group_rows(samples, samples.column("scene_token")),
                           group_rows(annotations, annotations.column("scene_token")),
-                          group_rows(cams, cam_scene))
+                          group_by_sample_scene(cams, samples))
     _TABLES.append(tables)
     return tables
 

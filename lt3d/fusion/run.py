@@ -28,7 +28,7 @@ from lt3d.fusion.domain import fused_score_domain
 from lt3d.fusion.params import resolve_params
 from lt3d.fusion.points import LIDAR_CHANNEL, load_points
 from lt3d.fusion.provenance import SIDE_TABLES
-from lt3d.io.groups import RowGroups, group_rows
+from lt3d.io.groups import RowGroups, group_by_sample_scene, group_rows
 from lt3d.io.store import Dataset, Store
 
 
@@ -161,12 +161,10 @@ def fuse_job(
         # every row per scene.
         if not grouped:
             ds_samples = ds.read("samples", columns=["sample_token", "scene_token"])
-            at = pc.index_in(sensors.column("sample_token"),
-                             value_set=ds_samples.column("sample_token"))
             grouped.append((
                 group_rows(lidar, lidar.column("scene_token")),
                 group_rows(camera, camera.column("scene_token")) if camera is not None else None,
-                group_rows(sensors, pc.take(ds_samples.column("scene_token"), at))))
+                group_by_sample_scene(sensors, ds_samples)))
         return grouped[0]
 
     def compute(scene: str) -> SceneOutput:

@@ -47,3 +47,13 @@ def group_rows(table: pa.Table, keys: pa.ChunkedArray | pa.Array) -> RowGroups:
     runs = {str(k): (int(starts[i]), int(counts[i]))
             for i, k in enumerate(enc.dictionary.to_pylist())}
     return RowGroups(table.take(pa.array(order)), runs)
+
+
+def group_by_sample_scene(table: pa.Table, samples: pa.Table) -> RowGroups:
+    """Group rows keyed by ``sample_token`` by their sample's scene.
+
+    ``samples``: the dataset's ``sample_token`` and ``scene_token``; rows of unknown samples
+    are left out.
+    """
+    at = pc.index_in(table.column("sample_token"), value_set=samples.column("sample_token"))
+    return group_rows(table, pc.take(samples.column("scene_token"), at))
