@@ -10,6 +10,7 @@ STORE ?= data
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q torch==2.13.0  # the CPU build; an unpinned torch pulls a CUDA one
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
