@@ -4,7 +4,8 @@ What a store holds, by folder: ``datasets/<name>/``, ``sources/<key>/``, ``detec
 ``evaluations/<key>/``, ``reports/<key>/`` (folders with a file record, see
 :mod:`lt3d.io.integrity`), ``runs/<run_id>/`` (a run's report page),
 ``calibration/<key>.json``, ``ablation/<key>.json`` (single JSON files written atomically),
-``artifacts/`` (small pipeline records), ``registry.duckdb`` and ``.locks/``.
+``artifacts/`` (small pipeline records: ``artifacts/checks/<key>.json`` says which data checks
+passed on which artifacts), ``registry.duckdb`` and ``.locks/``.
 
 Debris is what a writer leaves when it dies before committing: staging folders
 (``.*.staging-*``, ``<key>.partial``), moved-aside folders (``.trash-*``) and temporary files
@@ -12,7 +13,9 @@ Debris is what a writer leaves when it dies before committing: staging folders
 
 An artifact is *referenced* when a run of the registry recorded its key (any stage), or, for a
 detection entry, when another referenced entry names it (a fused entry's LiDAR and camera
-inputs).
+inputs). A passed-checks record is *stale* when the run that wrote it is not in the registry or
+a dataset or key it names is no longer in the store; ``lt3d gc`` removes stale records (a record
+only saves a run of the checks on exactly the artifacts it names).
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ FOLDER_KINDS = {"datasets": "dataset", "sources": "dataset", "detections": "dete
                 "evaluations": "evaluation", "reports": "report", "runs": "report"}
 #: Folders of single-file JSON artifacts -> the lock kind.
 FILE_KINDS = {"calibration": "calibration", "ablation": "ablation"}
+#: Records of the data checks that passed on a set of artifacts (lt3d.pipeline.benchmark).
+CHECKS_FOLDER = "artifacts/checks"
 _DEBRIS_RE = re.compile(r"^\.(.+?)\.(staging|tmp|trash)-|^\.trash-(.+)-[0-9a-f]{8}$")
 
 
@@ -40,7 +45,7 @@ class Finding:
     """One thing found in the store.
 
     Attributes:
-        kind: ``damaged``, ``debris`` or ``unreferenced``.
+        kind: ``damaged``, ``debris``, ``stale`` (a passed-checks record) or ``unreferenced``.
         folder: the store folder (``detections``, ``evaluations``, ...).
         key: the artifact's key (file or folder name).
         path: the path.
@@ -174,6 +179,43 @@ def unreferenced(store: Store) -> list[Finding]:
     return out
 
 
+def _in_store(root: Path, key: str) -> bool:
+    """Whether an artifact of any kind (or a source's ingest record) has this key."""
+    return (any((root / folder / key).is_dir() for folder in FOLDER_KINDS)
+            or any((root / folder / f"{key}.json").is_file()
+                   for folder in (*FILE_KINDS, "artifacts/ingest")))
+
+
+def stale_checks(store: Store, keys: set[str]) -> list[Finding]:
+    """Passed-checks records that cannot be used again (kind ``stale``; see the module docstring).
+
+    Removing one costs at most one run of the checks, so ``lt3d gc`` removes them by default.
+    """
+    out = []
+    root = store.root
+    for path in _children(root / CHECKS_FOLDER):
+        if path.suffix != ".json" or path.name.startswith("."):
+            continue
+        try:
+            rec = json.loads(path.read_text())
+            run_id = str(rec["run_id"])
+            names = [str(d) for d in rec["datasets"]]
+            artifacts = [str(k) for k in rec["keys"]]
+        except (OSError, ValueError, KeyError, TypeError):
+            out.append(Finding("stale", CHECKS_FOLDER, path.stem, path,
+                               "not a passed-checks record"))
+            continue
+        gone = [d for d in names if not (root / "datasets" / d).is_dir()]
+        gone += [k for k in artifacts if not _in_store(root, k)]
+        if run_id not in keys:
+            out.append(Finding("stale", CHECKS_FOLDER, path.stem, path,
+                               f"its run {run_id} is not in the registry"))
+        elif gone:
+            out.append(Finding("stale", CHECKS_FOLDER, path.stem, path,
+                               f"names artifacts no longer in the store: {', '.join(gone)}"))
+    return out
+
+
 def collect(store: Store, *, unreferenced_too: bool = False, dry_run: bool = False
             ) -> list[Finding]:
     """Remove debris and damaged artifacts (and, if asked, unreferenced ones); return them.
@@ -181,12 +223,13 @@ def collect(store: Store, *, unreferenced_too: bool = False, dry_run: bool = Fal
     Each removal holds the artifact's lock, so nothing a live writer is using is touched.
     """
     found = [f for f in scan(store) if f.kind in ("debris", "damaged")]
+    found += stale_checks(store, referenced_keys(store))
     if unreferenced_too:
         seen = {f.path for f in found}
         found += [f for f in unreferenced(store) if f.path not in seen]
     if dry_run:
         return found
-    kinds = {**FOLDER_KINDS, **FILE_KINDS}
+    kinds = {**FOLDER_KINDS, **FILE_KINDS, CHECKS_FOLDER: "checks"}
     removed = []
     for f in found:
         key = f.key if f.folder != "ablation" else f.key.removesuffix("-grid")

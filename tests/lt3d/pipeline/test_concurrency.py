@@ -202,3 +202,29 @@ def test_detect_force_recomputes_the_same_bytes(reference: Path, tmp_path: Path)
     forced = _cli(*args, "--force")
     assert forced.returncode == 0 and ": computed, key " in forced.stdout, forced.stdout
     assert artifact_digests(store) == artifact_digests(reference)
+
+
+def test_gc_unreferenced_collects_stale_check_records(reference: Path, tmp_path: Path) -> None:
+    """A passed-checks record of a run the registry lost, or naming a removed dataset, is stale."""
+    from lt3d.pipeline.maintenance import collect, referenced_keys, stale_checks
+
+    store = tmp_path / "store"
+    shutil.copytree(reference, store)
+    checks = store / "artifacts" / "checks"
+    live = sorted(checks.glob("*.json"))
+    assert live, "the benchmark records the checks that passed"
+    rec = json.loads(live[0].read_text())
+    (checks / ("0" * 32 + ".json")).write_text(
+        json.dumps({**rec, "run_id": "no-such-run"}))
+    (checks / ("1" * 32 + ".json")).write_text(
+        json.dumps({**rec, "datasets": ["gone-dataset"]}))
+    (checks / ("2" * 32 + ".json")).write_text("{not json")
+    found = {f.key: f.detail for f in stale_checks(Store(store), referenced_keys(Store(store)))}
+    assert found == {
+        "0" * 32: "its run no-such-run is not in the registry",
+        "1" * 32: "names artifacts no longer in the store: gone-dataset",
+        "2" * 32: "not a passed-checks record",
+    }
+    removed = collect(Store(store))  # stale records go without --unreferenced
+    assert {f.key for f in removed} == set(found)
+    assert sorted(checks.glob("*.json")) == live  # the live records are kept
