@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.lt3d-installed
 STORE ?= data
 
-.PHONY: demo test lint typecheck unit browser bench-ingest clean
+.PHONY: demo test lint typecheck unit browser bench-ingest models clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -37,6 +37,11 @@ unit: $(STAMP) browser
 	$(BIN)/pytest -n 2 --dist loadgroup -m "not slow and not reference"
 
 test: lint typecheck unit
+
+# Retrain the shipped checkpoints (lt3d/models/weights/) with the commands in their cards, on the
+# synthetic world of seed 1 (the demo's world is seed 0); CPU, about half an hour on 2 cores.
+models: $(STAMP)
+	LT3D=$(BIN)/lt3d bash scripts/train_models.sh
 
 bench-ingest: $(STAMP)
 	bash bench/refenv.sh

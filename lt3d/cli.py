@@ -176,6 +176,24 @@ def _mount_mcap() -> None:
 _mount_mcap()
 
 
+def _mount_models() -> None:
+    from lt3d.models.cli import app as models_app
+
+    app.add_typer(models_app, name="train")
+
+
+_mount_models()
+
+
+def _mount_av2() -> None:
+    from lt3d.io.av2 import cli as av2_cli
+
+    ingest_app.command("av2")(av2_cli.ingest_av2_cmd)
+
+
+_mount_av2()
+
+
 
 
 def configure_environment() -> None:
@@ -216,13 +234,41 @@ def synth(
         "sweeps, no images); the tables are byte-identical to the full world's.")] = False,
     workers: Annotated[int, typer.Option(
         help="Processes writing scenes (same bytes for any number).", min=1)] = 1,
+    format_: Annotated[str, typer.Option(
+        "--format", help="nuscenes (v1.0 tables) or av2 (the Argoverse 2 sensor-dataset "
+        "layout: a scene is a log, a sample a LiDAR sweep).")] = "nuscenes",
 ) -> None:
-    """Write the synthetic nuScenes-format world (tables, LiDAR sweeps, camera images)."""
+    """Write the synthetic world (nuScenes format, or --format av2; SIMULATED data)."""
     from concurrent.futures import ProcessPoolExecutor
 
+    if format_ not in ("nuscenes", "av2"):
+        from lt3d.errors import InputError
+
+        raise _fail(InputError(f"expected nuscenes or av2, got {format_!r}", field="--format"))
+    pool = ProcessPoolExecutor(workers) if workers > 1 else None
+    if format_ == "av2":
+        from lt3d.synth.av2 import generate_av2
+
+        try:
+            summary = generate_av2(dataroot, logs=scenes, sweeps_per_log=samples_per_scene,
+                                   seed=seed, val_logs=val_scenes, metadata_only=metadata_only,
+                                   instances_per_log=instances_per_scene,
+                                   log_map=None if pool is None else (
+                                       lambda fn, jobs: pool.map(fn, jobs)))
+        except (LT3DError, ValueError, FileExistsError) as exc:
+            raise _fail(exc) from None
+        finally:
+            if pool is not None:
+                pool.shutdown()
+        n_ann = sum(summary["counts"]["annotations_per_category"].values())
+        console.print(
+            f"synthetic Argoverse 2 world (simulated, seed {seed}"
+            + (", metadata only: no sensor files" if metadata_only else "")
+            + f") written to {dataroot}: logs {len(summary['logs'])}, sweeps "
+            + f"{len(summary['logs']) * samples_per_scene}, annotations {n_ann}")
+        return
     from lt3d.synth import generate
 
-    pool = ProcessPoolExecutor(workers) if workers > 1 else None
     try:
         summary = generate(dataroot, scenes=scenes, samples_per_scene=samples_per_scene,
                            seed=seed, val_scenes=val_scenes, metadata_only=metadata_only,
@@ -317,9 +363,10 @@ def info(
     dataset: Annotated[str, typer.Argument(help="Dataset name in the store.")],
     store: StoreOpt = None,
     taxonomy: Annotated[
-        str,
-        typer.Option(help="Taxonomy to count classes under: nuscenes-lt3d or nuscenes-detection."),
-    ] = "nuscenes-lt3d",
+        str | None,
+        typer.Option(help="Taxonomy to count classes under: nuscenes-lt3d or nuscenes-detection "
+                          "(av2-lt3d for AV2); default the dataset's first."),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
     json_strict: JsonStrictOpt = False,
 ) -> None:
@@ -377,10 +424,13 @@ def info(
 
 @app.command()
 def evaluate(
-    submission: Annotated[Path, typer.Argument(help="nuScenes detection submission JSON.")],
-    dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
-    split: Annotated[str, typer.Option(help="Split to evaluate, e.g. val or mini_val.")],
-    preset: Annotated[str, typer.Option(help="Evaluation preset: nuscenes or lt3d.")] = "lt3d",
+    submission: Annotated[Path, typer.Argument(
+        help="nuScenes detection submission JSON (AV2 presets: an AV2 detection feather).")],
+    dataset: Annotated[str | None, typer.Option(help="Dataset name in the store.")] = None,
+    split: Annotated[str | None, typer.Option(
+        help="Split to evaluate, e.g. val or mini_val.")] = None,
+    preset: Annotated[str, typer.Option(
+        help="Evaluation preset: nuscenes, lt3d, av2 or av2-lt3d.")] = "lt3d",
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("eval"),
     store: StoreOpt = None,
     confusion: Annotated[bool, typer.Option(help="Confusion within superclasses.")] = False,
@@ -390,9 +440,40 @@ def evaluate(
     per_box: Annotated[bool, typer.Option(
         "--per-box/--no-per-box",
         help="Also write the per-box tables eval_detections/eval_gt.parquet (for SQL).")] = False,
+    gt: Annotated[Path | None, typer.Option(
+        help="AV2 presets: ground-truth box feather (instead of --dataset/--split).")] = None,
+    av2_root: Annotated[Path | None, typer.Option(
+        help="AV2 presets with --gt: av2's dataset_dir (log folders with map/ and poses).")] = None,
+    roi: Annotated[bool, typer.Option(
+        "--roi/--no-roi", help="AV2 presets: evaluate only boxes in the map's ROI.")] = True,
+    compat: Annotated[str | None, typer.Option(
+        help="av2-lt3d: 'upstream' reproduces av2 0.3.4's evaluate_hierarchy.")] = None,
+    train_counts: Annotated[Path | None, typer.Option(
+        help="av2-lt3d: JSON of category -> train-split box count (the Many/Medium/Few groups)."
+    )] = None,
+    train_dataset: Annotated[str | None, typer.Option(
+        help="av2-lt3d: an AV2 dataset in the store whose train logs give the groups.")] = None,
 ) -> None:
     """Evaluate a submission: metrics_summary.json and curves (--per-box: per-box tables)."""
+    from lt3d.metrics.presets import preset_kind
     from lt3d.metrics.run import run_evaluate
+
+    try:
+        kind = preset_kind(preset)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    if kind == "av2":
+        _evaluate_av2(submission, preset, out, dataset=dataset, split=split, store=store,
+                      gt=gt, av2_root=av2_root, roi=roi, compat=compat, per_box=per_box,
+                      train_counts=train_counts, train_dataset=train_dataset)
+        return
+    if (gt is not None or av2_root is not None or compat is not None or not roi
+            or train_counts is not None or train_dataset is not None):
+        raise _fail(LT3DError(f"preset {preset}: --gt, --av2-root, --no-roi, --compat, "
+                              "--train-counts and --train-dataset are options of the AV2 "
+                              "presets (av2, av2-lt3d)"))
+    if dataset is None or split is None:
+        raise _fail(LT3DError(f"preset {preset}: --dataset and --split are required"))
 
     flags = {
         "confusion": confusion,
@@ -424,6 +505,45 @@ def evaluate(
     console.print(f"written to {out}")
 
 
+def _evaluate_av2(submission: Path, preset: str, out: Path, *, dataset: str | None,
+                  split: str | None, store: Path | None, gt: Path | None,
+                  av2_root: Path | None, roi: bool, compat: str | None, per_box: bool,
+                  train_counts: Path | None, train_dataset: str | None) -> None:
+    """``lt3d evaluate`` under an AV2 preset: run it, print av2's rounded table."""
+    from lt3d.metrics.av2.run import load_train_counts, run_evaluate_av2
+
+    if compat not in (None, "upstream"):
+        raise _fail(LT3DError(f"--compat: expected 'upstream', got {compat!r}"))
+    try:
+        counts = load_train_counts(train_counts) if train_counts is not None else None
+        _res, s = run_evaluate_av2(submission, preset, out, dataset=dataset, split=split,
+                                  store=store, gt=gt, av2_root=av2_root, roi=roi,
+                                  compat=compat == "upstream", per_box=per_box,
+                                  train_counts=counts, train_dataset=train_dataset)
+    except LT3DError as exc:
+        raise _fail(exc) from None
+    table = Table(title=f"preset {s['preset']} v{s['version']} ({s['config_hash']}), "
+                        f"ROI {'on' if s['roi'] else 'off'}")
+    table.add_column("category")
+    for k in ("AP", "ATE", "ASE", "AOE", "CDS"):
+        table.add_column(k, justify="right")
+    rows = {**s["rounded"]["categories"], "AVERAGE_METRICS": s["rounded"]["average"]}
+    for cat, row in rows.items():
+        table.add_row(cat, *(f"{row[k]:.3f}" for k in ("AP", "ATE", "ASE", "AOE", "CDS")))
+    console.print(table)
+    if "hierarchy" in s:
+        console.print("mAP_H  " + "  ".join(
+            f"{k} {v['mean_ap']:.4f}" for k, v in s["hierarchy"].items()
+            if v.get("mean_ap") is not None))
+        if s.get("groups"):
+            console.print("groups LCA0  " + "  ".join(
+                f"{g} {v['LCA0']:.4f}" for g, v in s["groups"].items() if "LCA0" in v)
+                + f"   ({s['groups_source']})")
+        for w in s.get("warnings", []):
+            console.print(f"note: {w}")
+    console.print(f"({s['eval_time']:.2f} s) written to {out}")
+
+
 @app.command()
 def detect(
     detector: Annotated[str, typer.Argument(help="Registered detector, e.g. sim-lidar.")],
@@ -439,6 +559,11 @@ def detect(
     ] = None,
     force: Annotated[bool, typer.Option(
         "--force", help="Recompute even when the result is stored.")] = False,
+    weights: Annotated[Path | None, typer.Option(
+        help="Checkpoint folder of a learned detector (default: its shipped one).")] = None,
+    model: Annotated[Path | None, typer.Option(
+        help="Model spec TOML of a user's model (onnx-2d, torchscript-2d, torchvision-2d).")
+    ] = None,
 ) -> None:
     """Run a detector over a split into the detection cache (scene by scene, resumable)."""
     from rich.progress import Progress
@@ -456,10 +581,19 @@ def detect(
             overrides[key] = json.loads(value)
         except json.JSONDecodeError:
             overrides[key] = value
+    for opt, path in (("weights", weights), ("model", model)):
+        if path is not None:
+            overrides[opt] = str(path)
     try:
+        from lt3d.detectors.sim import TAXONOMY, detector_params, taxonomy_of_dataset
+
         reg = get_detector(detector)
-        reg.params(overrides, label="--set")  # checked before anything is read or written
-        ds = Store(store).open_dataset(dataset)
+        st = Store(store)
+        known = dataset in st.list_datasets()
+        taxonomy = taxonomy_of_dataset(st.open_dataset(dataset)) if known else TAXONOMY
+        # checked (against the dataset taxonomy's profile) before anything is read or written
+        detector_params(reg, overrides, taxonomy, label="--set")
+        ds = st.open_dataset(dataset)
         n = sum(1 for s in ds.read("scenes").column("splits").to_pylist() if split in s)
         with Progress(console=err_console, transient=True) as progress:
             task = progress.add_task(f"{detector} on {dataset}/{split}", total=n)

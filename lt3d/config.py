@@ -73,6 +73,10 @@ class SynthSource(BaseModel):
     instances_per_scene: int | None = Field(default=None, ge=1,
                                             description="tracked objects per scene (default 32)")
     metadata_only: bool = Field(default=False, description="no sensor files (tables only)")
+    format: Literal["nuscenes", "av2"] = Field(
+        default="nuscenes", description="nuscenes (v1.0 tables) or av2 (the Argoverse 2 "
+        "sensor-dataset layout, lt3d synth --format av2: a scene is a log, a sample a sweep, "
+        "ingested with lt3d ingest av2; left out of the JSON when nuscenes)")
 
     @model_serializer(mode="wrap")
     def _without_defaults(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
@@ -82,6 +86,8 @@ class SynthSource(BaseModel):
                 doc.pop(name, None)
         if not doc.get("metadata_only"):
             doc.pop("metadata_only", None)
+        if doc.get("format") == "nuscenes":
+            doc.pop("format", None)  # nuScenes configs keep their hash and ingest key
         return doc
 
 
@@ -115,6 +121,55 @@ def _check_metadata_only(cfg: BenchmarkConfig) -> None:
                          "does)")
 
 
+#: The splits of an Argoverse 2 sensor dataset, in the order ``lt3d ingest av2`` keeps them.
+AV2_SPLITS = ("train", "val", "test")
+
+
+def av2_splits(cfg: BenchmarkConfig) -> tuple[str, ...]:
+    """The AV2 splits a config names (calibrate, evaluate, train), in :data:`AV2_SPLITS` order.
+
+    The benchmark ingests all of them into one dataset (``lt3d ingest av2 --split A --split B``;
+    the scenes' ``splits`` say which log is in which), so calibration runs on train logs and
+    evaluation on val logs, and the ``av2-lt3d`` groups come from the train logs' counts.
+    """
+    named = {cfg.splits.calibrate, cfg.splits.evaluate}
+    if cfg.splits.train is not None:
+        named.add(cfg.splits.train)
+    return tuple(s for s in AV2_SPLITS if s in named)
+
+
+def _check_av2(cfg: BenchmarkConfig) -> None:
+    """What an Argoverse 2 dataset needs: AV2 splits, AV2 presets, av2-lt3d fusion presets.
+
+    Raises:
+        ValueError: a split that is not an AV2 one (train, val, test), a preset that is not of
+            kind ``av2``, a fusion method whose preset is for another taxonomy than
+            ``av2-lt3d``, or the ablation (it runs the nuScenes presets). A calibrated method
+            (``mmlf-av2``) is tuned on the AV2 per-class AP of the ``av2-lt3d`` preset
+            (:mod:`lt3d.fusion.calibrate`).
+    """
+    from lt3d.fusion.params import resolve_params
+    from lt3d.metrics.presets import preset_kind
+
+    for name, split in (("calibrate", cfg.splits.calibrate), ("evaluate", cfg.splits.evaluate),
+                        ("train", cfg.splits.train)):
+        if split is not None and split not in AV2_SPLITS:
+            raise ValueError(f"splits.{name}: expected an AV2 split {list(AV2_SPLITS)}, got "
+                             f"{split!r}")
+    for preset in cfg.evaluation.presets:
+        if preset_kind(preset) != "av2":
+            raise ValueError(f"evaluation.presets: {preset!r} is not an AV2 preset; an AV2 "
+                             "dataset is evaluated with av2 or av2-lt3d")
+    for method in cfg.fusion.methods:
+        resolved = resolve_params(method, cfg.fusion_params(method) or None)
+        if resolved.method != "identity" and resolved.taxonomy != "av2-lt3d":
+            raise ValueError(f"fusion method {method!r} is for taxonomy {resolved.taxonomy}: "
+                             "an AV2 dataset needs an av2-lt3d preset (e.g. mmf-av2, mmlf-av2)")
+    if cfg.report.ablation:
+        raise ValueError("report.ablation: the ablation fuses with the nuScenes presets (mmf, "
+                         "mmlf); set report.ablation = false on an AV2 dataset")
+
+
 def metadata_only_config(cfg: BenchmarkConfig) -> tuple[BenchmarkConfig, list[str]]:
     """``cfg`` on its synthetic world without sensor files (``lt3d benchmark --metadata-only``).
 
@@ -139,6 +194,10 @@ def metadata_only_config(cfg: BenchmarkConfig) -> tuple[BenchmarkConfig, list[st
         changes["report.ablation"] = False
         notes.append("--metadata-only: the ablation is left out (its matching grid fuses with "
                      "the LiDAR points, which a metadata-only world has not)")
+    if cfg.dataset.source.format == "av2":
+        notes.append("--metadata-only: an AV2 world without sensor files has no camera frames "
+                     "(AV2 names a frame by its image file), so the camera-2D detections are "
+                     "empty and late fusion keeps the LiDAR boxes as they are")
     try:
         return cfg.with_changes(changes), notes
     except ValidationError as exc:
@@ -188,12 +247,43 @@ class McapSource(BaseModel):
                                description="split-lists JSON file (default: the official lists)")
 
 
+class Av2Source(BaseModel):
+    """An Argoverse 2 sensor dataset on disk (``lt3d ingest av2 DATAROOT --split SPLIT``).
+
+    The benchmark ingests every split its ``splits`` name (calibrate, evaluate, train) into
+    one dataset (:func:`av2_splits`), e.g. calibration on the train logs and evaluation on the
+    val logs. ``logs``: the log ids to ingest (default every log of the
+    split; left out of the JSON when not given). The annotation, pose, calibration and map files
+    of the splits' logs are digested into the ingest key (the sensor files are referenced).
+    """
+
+    model_config = _FROZEN
+    kind: Literal["av2"] = "av2"
+    dataroot: str
+    logs: tuple[str, ...] | None = Field(default=None, min_length=1,
+                                         description="log ids (default: every log)")
+
+    @model_serializer(mode="wrap")
+    def _without_default_logs(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        doc: dict[str, Any] = handler(self)
+        if doc.get("logs") is None:
+            doc.pop("logs", None)
+        return doc
+
+
+def is_av2_source(source: Any) -> bool:
+    """Whether a dataset source gives an Argoverse 2 dataset (an AV2 source or synth world)."""
+    return isinstance(source, Av2Source) or (
+        isinstance(source, SynthSource) and source.format == "av2")
+
+
 class DatasetConfig(BaseModel):
     """The dataset: its name in the store and where it comes from."""
 
     model_config = _FROZEN
     name: str = Field(pattern=_NAME)
-    source: Annotated[SynthSource | NuScenesSource | McapSource, Field(discriminator="kind")]
+    source: Annotated[SynthSource | NuScenesSource | McapSource | Av2Source,
+                      Field(discriminator="kind")]
 
 
 class SplitsConfig(BaseModel):
@@ -308,8 +398,11 @@ class BenchmarkConfig(BaseModel):
         _check_metadata_only(self)
         if not self.evaluation.presets:
             raise ValueError("evaluation.presets: expected at least one preset")
-        for preset in self.evaluation.presets:
-            load_preset(preset)
+        if is_av2_source(self.dataset.source):
+            _check_av2(self)
+        else:
+            for preset in self.evaluation.presets:
+                load_preset(preset)
         return self
 
     def canonical_json(self) -> str:

@@ -43,6 +43,15 @@ class InputError(LT3DError):
         super().__init__(f"{': '.join(where)}: {message}" if where else message)
 
 
+class UpstreamUnsupported(LT3DError):
+    """An input that the reference cannot evaluate, asked for in a mode that reproduces it.
+
+    Raised by ``--compat upstream`` evaluations (e.g. av2 0.3.4's ``evaluate_hierarchy``)
+    where the reference itself would crash; the message names the record and says why, and
+    that the default (fixed) evaluation accepts the input.
+    """
+
+
 class UnknownName(LT3DError, KeyError):
     """A name (class, taxonomy, dataset, ...) that lt3d does not know."""
 

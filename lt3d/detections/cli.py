@@ -34,8 +34,9 @@ def _say(text: str) -> None:
 
 @app.command("import")
 def import_cmd(
-    fmt: Annotated[str, typer.Argument(metavar="FORMAT", help="nusc, coco or txt.")],
-    path: Annotated[Path, typer.Argument(help="The file (for txt: the folder of .txt files).")],
+    fmt: Annotated[str, typer.Argument(metavar="FORMAT", help="nusc, av2, coco or txt.")],
+    path: Annotated[Path, typer.Argument(
+        help="The file (for txt: the folder of .txt files; for av2: the .feather).")],
     dataset: Annotated[str, typer.Option(help="Dataset name in the store.")],
     split: Annotated[str, typer.Option(help="Split the detections' samples are in.")],
     name: Annotated[
@@ -43,9 +44,14 @@ def import_cmd(
     ],
     detector_version: Annotated[str, typer.Option(help="Detector version.")] = "import",
     modality: Annotated[
-        str | None, typer.Option(help="lidar or camera (default lidar for nusc, else camera).")
+        str | None,
+        typer.Option(help="lidar or camera (default lidar for nusc and av2, else camera)."),
     ] = None,
-    taxonomy: Annotated[str, typer.Option(help="Taxonomy of the classes.")] = "nuscenes-lt3d",
+    taxonomy: Annotated[
+        str | None,
+        typer.Option(help="Taxonomy of the classes (default the dataset's first: nuscenes-lt3d, "
+                          "av2-lt3d for an AV2 dataset)."),
+    ] = None,
     image_list: Annotated[
         Path | None, typer.Option(help="COCO: JSON mapping image ids to sample_token + channel.")
     ] = None,
@@ -71,6 +77,9 @@ def import_cmd(
         cache = DetectionCache(store)
         ds = cache.store.open_dataset(dataset)
         cats = load_categories(categories) if categories is not None else None
+        if taxonomy is None:
+            known = ds.manifest.get("taxonomies")
+            taxonomy = str(known[0]) if isinstance(known, list) and known else "nuscenes-lt3d"
         entry = import_detections(
             cache,
             fmt,
@@ -101,7 +110,8 @@ def export_cmd(
     out: Annotated[Path, typer.Option(help="Output file.")],
     fmt: Annotated[
         str | None,
-        typer.Option("--format", help="nusc (3D) or coco (2D); default by the entry's kind."),
+        typer.Option("--format",
+                     help="nusc or av2 (3D), coco (2D); default nusc or coco by the entry's kind."),
     ] = None,
     categories: Annotated[
         Path | None, typer.Option(help="coco: JSON category list (id -> class).")
@@ -116,7 +126,7 @@ def export_cmd(
     ] = None,
     store: StoreOpt = None,
 ) -> None:
-    """Export an entry to a nuScenes submission JSON or COCO results JSON.
+    """Export an entry to a nuScenes submission JSON, an AV2 .feather or COCO results JSON.
 
     With ``--taxonomy nuscenes-detection`` a submission has the official classes, which the
     nuScenes devkit and ``lt3d evaluate --preset nuscenes`` take; what was dropped is printed.

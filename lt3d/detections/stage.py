@@ -39,9 +39,11 @@ from lt3d.detections.formats import (
     FORMATS,
     META_FLAGS,
     default_categories,
+    read_av2,
     read_coco,
     read_nusc_file,
     read_txt,
+    write_av2,
     write_coco,
     write_nusc,
 )
@@ -51,7 +53,9 @@ from lt3d.io.store import Dataset, file_digest
 from lt3d.taxonomy import class_translation, load_taxonomy
 
 #: The score domain each import format gives its scores (module docstring).
-FORMAT_SCORE_DOMAINS = {"nusc": "[0, 1]", "coco": "real", "txt": "[0, 1]"}
+FORMAT_SCORE_DOMAINS = {"nusc": "[0, 1]", "coco": "real", "txt": "[0, 1]", "av2": "[0, 1]"}
+#: The 3D import formats (the others are 2D).
+FORMATS_3D = ("nusc", "av2")
 
 
 def source_digest(path: Path) -> str:
@@ -85,16 +89,16 @@ def import_spec(
     """
     if fmt not in FORMATS:
         raise InputError(f"expected a format of {list(FORMATS)}, got {fmt!r}", field="format")
-    kind = "3d" if fmt == "nusc" else "2d"
+    kind = "3d" if fmt in FORMATS_3D else "2d"
     modality = modality or ("lidar" if kind == "3d" else "camera")
     if kind == "2d" and modality != "camera":
         raise InputError(
             f"expected modality 'camera' for {fmt} (2D) detections, got {modality!r}",
             field="modality",
         )
-    if fmt == "nusc" and (image_list is not None or categories is not None):
+    if fmt in FORMATS_3D and (image_list is not None or categories is not None):
         raise InputError(
-            "expected no image list or categories for nusc detections",
+            f"expected no image list or categories for {fmt} detections",
             field="image_list/categories",
         )
     config: dict[str, Any] = {"format": fmt, "source_sha256": source_digest(path)}
@@ -196,6 +200,8 @@ def import_detections(
         flags = {k: v for k, v in (sub.meta if isinstance(sub.meta, dict) else {}).items()
                  if k in META_FLAGS and isinstance(v, bool)}
         notes["submission_meta"] = flags
+    elif fmt == "av2":
+        dets = read_av2(path, dataset, split, taxonomy)
     elif fmt == "coco":
         dets = read_coco(path, dataset, split, taxonomy, image_list=il, categories=cats)
     else:
@@ -318,10 +324,10 @@ def export_entry(
             file=str(entry.path),
             field="dataset",
         )
-    if fmt not in ("nusc", "coco"):
-        raise InputError(f"expected an export format of ['nusc', 'coco'], got {fmt!r}",
+    if fmt not in ("nusc", "coco", "av2"):
+        raise InputError(f"expected an export format of ['nusc', 'coco', 'av2'], got {fmt!r}",
                          field="format")
-    want = "detections_3d" if fmt == "nusc" else "detections_2d"
+    want = "detections_3d" if fmt in FORMATS_3D else "detections_2d"
     if entry.table != want:
         raise InputError(
             f"expected {want[-2:].upper()} detections for the {fmt} format, got "
@@ -336,6 +342,9 @@ def export_entry(
     if target != source:
         dets, dropped = translate(dets, target)
     written = _counts(dets)
+    if fmt == "av2" and isinstance(dets, Detections3D):
+        path = write_av2(dets, out, ds)
+        return ExportResult(path, fmt, len(dets), target, source, written, dropped)
     if isinstance(dets, Detections3D):
         meta = submission_meta(cache, entry)
         path = write_nusc(dets, out, ds, entry.manifest["split"], meta=meta)

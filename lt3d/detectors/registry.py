@@ -10,6 +10,8 @@ from typing import Any
 import pyarrow as pa
 
 from lt3d.detectors import hog, sim
+from lt3d.detectors.learned import learned3d_detectors
+from lt3d.detectors.learned2d import learned2d_detectors
 from lt3d.detectors.scene import SceneInputs
 from lt3d.errors import UnknownName
 
@@ -25,6 +27,12 @@ class RegisteredDetector:
         simulated: whether its output is simulated from the GT (always labelled so).
         description: one line for reports.
         run: ``(scene, dataroot, seed, params) -> Arrow table`` for one scene.
+        configure: for a detector without a ``sim.toml`` profile (the learned ones):
+            ``(overrides, label) -> params``, checking the overrides before any work.
+        identity: ``params -> (weights file, key params)``: what goes into the cache key
+            instead of the raw params (the weights' SHA-256 and the model config, not paths);
+            it loads and validates the model's files, before anything is written.
+        model_version: the version of a detector with ``configure`` (in its cache key).
     """
 
     name: str
@@ -33,23 +41,31 @@ class RegisteredDetector:
     simulated: bool
     description: str
     run: Callable[[SceneInputs, Path, int, dict[str, Any]], pa.Table]
+    configure: Callable[[dict[str, Any] | None, str], dict[str, Any]] | None = None
+    identity: Callable[[dict[str, Any]], tuple[Path | None, dict[str, Any]]] | None = None
+    model_version: int = 1
 
     @property
     def version(self) -> int:
         """Version of the detector's profile (part of its cache key)."""
+        if self.configure is not None:
+            return self.model_version
         return int(sim.profiles()[self.name]["version"])
 
     def params(
-        self, overrides: dict[str, Any] | None = None, *, label: str = "params"
+        self, overrides: dict[str, Any] | None = None, *, label: str = "params",
+        taxonomy: str = sim.TAXONOMY,
     ) -> dict[str, Any]:
-        """The detector's parameters (its profile) with ``overrides`` applied.
+        """The detector's parameters (its profile for ``taxonomy``) with ``overrides`` applied.
 
         Raises:
             lt3d.detectors.sim.ParameterError: an unknown parameter, or a value of the wrong
                 type or out of range (:func:`lt3d.detectors.sim.check_overrides`); ``label``
                 names how the overrides were given (``--set`` on the command line).
         """
-        return sim.profile(self.name, overrides, label=label)
+        if self.configure is not None:
+            return self.configure(overrides, label)
+        return sim.profile(self.name, overrides, label=label, taxonomy=taxonomy)
 
 
 DETECTORS: dict[str, RegisteredDetector] = {
@@ -74,6 +90,8 @@ DETECTORS: dict[str, RegisteredDetector] = {
         lambda scene, root, seed, p: hog.hog_people(scene, root, p),
     ),
 }
+DETECTORS.update(learned2d_detectors(RegisteredDetector))
+DETECTORS.update(learned3d_detectors(RegisteredDetector))
 
 
 def get_detector(name: str) -> RegisteredDetector:

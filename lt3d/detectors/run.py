@@ -11,7 +11,7 @@ import pyarrow as pa
 from lt3d.detections.cache import CacheEntry, DetectionCache, DetectorSpec
 from lt3d.detectors.registry import get_detector
 from lt3d.detectors.scene import load_scene
-from lt3d.detectors.sim import TAXONOMY
+from lt3d.detectors.sim import detector_params, taxonomy_of_dataset
 from lt3d.io.store import Store
 
 
@@ -35,12 +35,15 @@ def run_detector(
     store = store if isinstance(store, Store) else Store(store)
     ds = store.open_dataset(dataset)
     reg = get_detector(name)
-    params = reg.params(overrides)
+    taxonomy = taxonomy_of_dataset(ds)
+    params, version = detector_params(reg, overrides, taxonomy)
+    weights, key_params = reg.identity(params) if reg.identity is not None else (None, params)
     spec = DetectorSpec(
         name=name,
-        version=str(reg.version),
-        config={"params": params, "seed": seed, "simulated": reg.simulated},
-        taxonomy=TAXONOMY,
+        version=version,
+        config={"params": key_params, "seed": seed, "simulated": reg.simulated},
+        weights=weights,
+        taxonomy=taxonomy,
         kind="3d" if reg.table == "detections_3d" else "2d",
         modality="lidar" if reg.modality == "lidar" else "camera",
     )

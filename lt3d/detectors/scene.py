@@ -23,12 +23,15 @@ class SceneInputs:
         annotations: the scene's GT (``annotations`` columns) with ``_sample`` (row of the sample
             in ``samples``) and ``ego_dist_m`` (BEV distance to the ego at the key frame).
         cameras: the scene's key-frame camera records (``sensors`` columns), with ``_sample``.
+        lidar: the scene's key-frame LiDAR records (``sensors`` columns), then its LiDAR
+            sweeps (``sweeps`` rows, when the dataset has them), for the learned detectors.
     """
 
     scene_token: str
     samples: pa.Table
     annotations: pa.Table
     cameras: pa.Table
+    lidar: pa.Table | None = None
 
 
 def scene_seed(seed: int, scene_token: str) -> np.random.Generator:
@@ -43,6 +46,7 @@ class _SceneTables:
     samples: RowGroups
     annotations: RowGroups
     cameras: RowGroups
+    lidar: RowGroups | None = None
 
 
 #: The last dataset's tables grouped by scene: a stage computing many scenes reads each table
@@ -59,9 +63,14 @@ def _scene_tables(dataset: Dataset) -> _SceneTables:
     annotations = dataset.read("annotations")
     sensors = dataset.read("sensors")
     cams = sensors.filter(pc.field("modality") == "camera")
+    lidar = sensors.filter(pc.field("modality") == "lidar")
+    if int(dataset.manifest.get("counts", {}).get("sweeps", 0)):
+        sweeps = dataset.read("sweeps")
+        lidar = pa.concat_tables([lidar, sweeps.filter(pc.field("modality") == "lidar")])
     tables = _SceneTables(key, group_rows(samples, samples.column("scene_token")),
                           group_rows(annotations, annotations.column("scene_token")),
-                          group_by_sample_scene(cams, samples))
+                          group_by_sample_scene(cams, samples),
+                          group_by_sample_scene(lidar, samples))
     _TABLES.append(tables)
     return tables
 
@@ -86,4 +95,5 @@ def load_scene(dataset: Dataset, scene_token: str) -> SceneInputs:
     ann = ann.append_column("ego_dist_m", pa.array(np.sqrt(dx * dx + dy * dy)))
     cams = tables.cameras.rows(scene_token)
     cams = cams.append_column("_sample", pc.index_in(cams.column("sample_token"), value_set=tokens))
-    return SceneInputs(scene_token, samples, ann, cams)
+    lidar = tables.lidar.rows(scene_token) if tables.lidar is not None else None
+    return SceneInputs(scene_token, samples, ann, cams, lidar)

@@ -2,6 +2,13 @@
 
 Each is a pure function of one scene's GT, a profile (``data/sim.toml``, overridable) and a seed,
 vectorised over the scene's boxes. See ``data/sim.toml`` for what each profile reproduces.
+
+Profiles are per taxonomy: the top-level tables of ``sim.toml`` are those of ``nuscenes-lt3d``
+(:data:`TAXONOMY`); ``[taxonomies.<name>.<detector>]`` are the whole profiles of another
+taxonomy (``av2-lt3d``), which name it in their ``taxonomy`` key. A detector reads the classes of
+its profile's taxonomy from the annotations' ``class_<taxonomy>`` column, else from
+``class_nuscenes_lt3d``, the LT3D class column every stage reads (an AV2 dataset keeps its
+``av2-lt3d`` classes there: its manifest's ``class_columns``).
 """
 
 from __future__ import annotations
@@ -17,21 +24,85 @@ import numpy as np
 import pyarrow as pa
 
 from lt3d.detectors.scene import SceneInputs, scene_seed
-from lt3d.errors import InputError
+from lt3d.errors import InputError, UnknownName
 from lt3d.geometry.boxes import Boxes3D
 from lt3d.geometry.camera import CameraBatch, candidate_pairs, project_box_pairs
 from lt3d.geometry.se3 import quat_from_yaw, yaw_from_quat
+from lt3d.io.store import Dataset
 from lt3d.taxonomy import load_taxonomy
 from lt3d.typing import NDArrayBool, NDArrayF64, NDArrayI64
 
 TAXONOMY = "nuscenes-lt3d"
+#: The LT3D class column of the annotations (any taxonomy's, unless it has its own column).
+LT3D_CLASS_COLUMN = "class_nuscenes_lt3d"
+_TAXONOMIES_KEY = "taxonomies"
+#: Profile keys that are not parameters (never overridden).
+_RESERVED = ("version", "taxonomy")
 
 
 @cache
-def profiles() -> dict[str, dict[str, Any]]:
-    """The shipped error profiles, by detector name."""
+def _profile_doc() -> dict[str, Any]:
     text = resources.files("lt3d.detectors").joinpath("data", "sim.toml").read_text()
     return tomllib.loads(text)
+
+
+def profile_taxonomies() -> tuple[str, ...]:
+    """The taxonomies with shipped profiles (:data:`TAXONOMY` first)."""
+    return (TAXONOMY, *sorted(_profile_doc().get(_TAXONOMIES_KEY, {})))
+
+
+@cache
+def profiles(taxonomy: str = TAXONOMY) -> dict[str, dict[str, Any]]:
+    """The shipped error profiles of ``taxonomy``, by detector name.
+
+    Raises:
+        UnknownName: a taxonomy without shipped profiles.
+    """
+    doc = _profile_doc()
+    if taxonomy == TAXONOMY:
+        return {k: v for k, v in doc.items() if k != _TAXONOMIES_KEY}
+    per = doc.get(_TAXONOMIES_KEY, {})
+    if taxonomy not in per:
+        raise UnknownName(f"no simulated-detector profiles for taxonomy {taxonomy!r}; expected "
+                          f"one of {list(profile_taxonomies())}")
+    return {str(k): dict(v) for k, v in per[taxonomy].items()}
+
+
+def profile_taxonomy(p: dict[str, Any]) -> str:
+    """The taxonomy a profile is for (its ``taxonomy`` key; :data:`TAXONOMY` without one)."""
+    return str(p.get("taxonomy", TAXONOMY))
+
+
+def dataset_taxonomy(manifest: dict[str, Any]) -> str:
+    """The taxonomy the simulated detectors use on a dataset (from its manifest).
+
+    The first of the manifest's ``taxonomies`` (an AV2 ingest writes ``["av2-lt3d"]``) that has
+    shipped profiles; :data:`TAXONOMY` for a manifest without (every nuScenes-format dataset).
+    """
+    for name in manifest.get("taxonomies") or ():
+        if isinstance(name, str) and name in profile_taxonomies():
+            return name
+    return TAXONOMY
+
+
+def detector_params(reg: Any, overrides: dict[str, Any] | None, taxonomy: str, *,
+                    label: str = "params") -> tuple[dict[str, Any], str]:
+    """A registered detector's params and profile version on a dataset of ``taxonomy``.
+
+    For :data:`TAXONOMY`, and for a detector configured otherwise than by a ``sim.toml``
+    profile (``reg.configure``: the learned ones), exactly ``reg.params(overrides)`` and
+    ``reg.version`` (nuScenes keys unchanged); for another taxonomy the detector's shipped
+    profile there (:func:`profiles`).
+    """
+    if taxonomy == TAXONOMY or getattr(reg, "configure", None) is not None:
+        return reg.params(overrides, label=label), str(reg.version)
+    params = profile(reg.name, overrides, label=label, taxonomy=taxonomy)
+    return params, str(params["version"])
+
+
+def taxonomy_of_dataset(dataset: Dataset) -> str:
+    """:func:`dataset_taxonomy` of a dataset in the store."""
+    return dataset_taxonomy(dataset.manifest)
 
 
 class ParameterError(InputError, ValueError):
@@ -74,9 +145,10 @@ def _bounds_text(lo: float | None, hi: float | None, open_lo: bool) -> str:
 
 
 def _check_value(value: Any, default: Any, top: str, path: str,
-                 fail: Callable[[str, str, Any], ParameterError]) -> None:
+                 fail: Callable[[str, str, Any], ParameterError],
+                 taxonomy: str = TAXONOMY) -> None:
     """Check ``value`` against the shape and type of the profile's ``default`` (recursively)."""
-    classes = load_taxonomy(TAXONOMY).classes
+    classes = load_taxonomy(taxonomy).classes
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise fail(path, "true or false", value)
@@ -97,7 +169,7 @@ def _check_value(value: Any, default: Any, top: str, path: str,
     elif isinstance(default, str):
         if default in classes:
             if not isinstance(value, str) or value not in classes:
-                raise fail(path, f"a class of {TAXONOMY} ({', '.join(classes)})", value)
+                raise fail(path, f"a class of {taxonomy} ({', '.join(classes)})", value)
         elif not isinstance(value, str):
             raise fail(path, "a string", value)
     elif isinstance(default, list):
@@ -109,12 +181,12 @@ def _check_value(value: Any, default: Any, top: str, path: str,
             if not isinstance(value, list):
                 raise fail(path, f"a list of entries like {default[0]}", value)
             for i, v in enumerate(value):
-                _check_value(v, default[0], top, f"{path}[{i}]", fail)
+                _check_value(v, default[0], top, f"{path}[{i}]", fail, taxonomy)
         else:  # a fixed-length vector
             if not isinstance(value, list) or len(value) != len(default):
                 raise fail(path, f"a list of {len(default)} values like {default}", value)
             for i, (v, d) in enumerate(zip(value, default, strict=True)):
-                _check_value(v, d, top, f"{path}[{i}]", fail)
+                _check_value(v, d, top, f"{path}[{i}]", fail, taxonomy)
     elif isinstance(default, dict):
         if not isinstance(value, dict):
             raise fail(path, f"a table like {default}", value)
@@ -122,14 +194,14 @@ def _check_value(value: Any, default: Any, top: str, path: str,
         first = next(iter(default.values()))
         for k, v in value.items():
             if class_keys and k not in classes:
-                raise fail(f"{path}.{k}", f"a class of {TAXONOMY} as the key", k)
+                raise fail(f"{path}.{k}", f"a class of {taxonomy} as the key", k)
             if not class_keys and k not in default:
                 raise fail(f"{path}.{k}", f"a key in {sorted(default)}", k)
-            _check_value(v, default.get(k, first), top, f"{path}.{k}", fail)
+            _check_value(v, default.get(k, first), top, f"{path}.{k}", fail, taxonomy)
 
 
 def check_overrides(name: str, overrides: dict[str, Any] | None, *,
-                    label: str = "params") -> None:
+                    label: str = "params", taxonomy: str = TAXONOMY) -> None:
     """Check parameter overrides of detector ``name`` against its profile, before any work.
 
     Each value must have the type and shape of the profile's value (a number, an integer, a
@@ -142,12 +214,16 @@ def check_overrides(name: str, overrides: dict[str, Any] | None, *,
         overrides: parameter name -> value.
         label: how the overrides were given, naming the field: ``--set`` gives
             ``--set recall``, ``params`` gives ``params.recall``.
+        taxonomy: whose profile (:func:`profiles`); class names are that taxonomy's.
 
     Raises:
         ParameterError: an unknown parameter or a bad value, naming the detector (record) and
             the field.
     """
-    base = profiles()[name]
+    base = profiles(taxonomy).get(name)
+    if base is None:
+        raise UnknownName(f"detector {name!r} has no profile for taxonomy {taxonomy!r}; "
+                          f"expected one of {sorted(profiles(taxonomy))}")
 
     def field(path: str) -> str:
         return f"{label} {path}" if label.startswith("-") else f"{label}.{path}"
@@ -156,18 +232,18 @@ def check_overrides(name: str, overrides: dict[str, Any] | None, *,
         return ParameterError(f"expected {what}, got {got!r:.80}", record=name, field=field(path))
 
     for k, v in (overrides or {}).items():
-        if k not in base or k == "version":
-            known = sorted(p for p in base if p != "version")
+        if k not in base or k in _RESERVED:
+            known = sorted(p for p in base if p not in _RESERVED)
             raise ParameterError(f"unknown parameter {k!r}; expected one of {known}",
                                  record=name, field=field(str(k)))
-        _check_value(v, base[k], k, k, fail)
+        _check_value(v, base[k], k, k, fail, taxonomy)
 
 
 def profile(name: str, overrides: dict[str, Any] | None = None, *,
-            label: str = "params") -> dict[str, Any]:
-    """A detector's profile with ``overrides`` applied (checked by :func:`check_overrides`)."""
-    check_overrides(name, overrides, label=label)
-    base = dict(profiles()[name])
+            label: str = "params", taxonomy: str = TAXONOMY) -> dict[str, Any]:
+    """A detector's profile of ``taxonomy`` with ``overrides`` applied (checked first)."""
+    check_overrides(name, overrides, label=label, taxonomy=taxonomy)
+    base = dict(profiles(taxonomy)[name])
     base.update(overrides or {})
     return base
 
@@ -181,20 +257,28 @@ def _beta(rng: np.random.Generator, ab: list[float], n: int) -> NDArrayF64:
     return np.asarray(rng.beta(ab[0], ab[1], n), dtype=np.float64)
 
 
-def _gt(scene: SceneInputs) -> tuple[Any, NDArrayI64, NDArrayBool]:
-    """GT rows with an LT3D class, their class codes and whether they exist at all."""
-    tax = load_taxonomy(TAXONOMY)
+def _gt(scene: SceneInputs, taxonomy: str = TAXONOMY) -> tuple[Any, NDArrayI64, NDArrayBool]:
+    """GT rows with a class of ``taxonomy``, their class codes and whether they exist at all."""
+    tax = load_taxonomy(taxonomy)
     ann = scene.annotations
-    names = ann.column("class_nuscenes_lt3d").to_pylist()
-    codes = np.array([tax.classes.index(c) if c is not None else -1 for c in names], dtype=np.int64)
+    own = "class_" + taxonomy.replace("-", "_")
+    column = own if own in ann.column_names else LT3D_CLASS_COLUMN
+    names = ann.column(column).to_pylist()
+    index = {c: i for i, c in enumerate(tax.classes)}
+    unknown = sorted({c for c in names if c is not None and c not in index})
+    if unknown:
+        raise InputError(f"expected classes of {taxonomy} (the detector profile's), got "
+                         f"{unknown[:5]}", file="annotations", field=column)
+    codes = np.array([index[c] if c is not None else -1 for c in names], dtype=np.int64)
     return ann, codes, codes >= 0
 
 
 def _detections_3d(
     scene: SceneInputs, sample: NDArrayI64, cls: NDArrayI64, score: NDArrayF64,
     center: NDArrayF64, lwh: NDArrayF64, yaw: NDArrayF64, vel: NDArrayF64,
+    *, taxonomy: str = TAXONOMY,
 ) -> pa.Table:
-    tax = load_taxonomy(TAXONOMY)
+    tax = load_taxonomy(taxonomy)
     order = np.lexsort((-score, sample))  # per sample, by descending score
     sample, cls, score = sample[order], cls[order], score[order]
     center, lwh, yaw, vel = center[order], lwh[order], yaw[order], vel[order]
@@ -239,28 +323,37 @@ def _background(
     return sample, cls, np.column_stack([xy, ego[sample, 2] + 0.8])
 
 
-def _class_freq(codes: NDArrayI64) -> NDArrayF64:
-    n = len(load_taxonomy(TAXONOMY).classes)
+def _class_freq(codes: NDArrayI64, taxonomy: str = TAXONOMY) -> NDArrayF64:
+    n = len(load_taxonomy(taxonomy).classes)
     f = np.bincount(codes[codes >= 0], minlength=n).astype(np.float64) + 0.5
     return np.asarray(f / f.sum(), dtype=np.float64)
 
 
 @cache
-def _class_sizes() -> NDArrayF64:
+def _class_sizes(taxonomy: str = TAXONOMY) -> NDArrayF64:
     """A typical (l, w, h) per class, in taxonomy order, for background false positives.
 
     The synthetic world's mean box size of each raw category the class maps
     (``size_wlh_mean_m`` of ``lt3d/synth/data/categories.toml``, near the nuScenes class means),
     averaged with the categories' sampling weights (bus: bendy and rigid; emergency_vehicle:
-    ambulance and police). Read-only, the same every call.
+    ambulance and police). For ``av2-lt3d``: of the AV2 world's object kinds labelled with the
+    class (``lt3d/synth/data/av2_categories.toml``). Read-only, the same every call.
     """
-    from lt3d.synth.catalog import load_catalog
+    tax = load_taxonomy(taxonomy)
+    if tax.dataset == "av2":
+        from lt3d.synth.av2 import load_av2_catalog
 
-    tax = load_taxonomy(TAXONOMY)
-    cats = load_catalog().categories
+        av2 = load_av2_catalog()
+        cats = av2.catalog.categories
+        mapping = dict(av2.av2_category)
+    else:
+        from lt3d.synth.catalog import load_catalog
+
+        cats = load_catalog().categories
+        mapping = dict(tax.mapping)
     sizes = np.empty((len(tax.classes), 3), dtype=np.float64)
     for i, cls in enumerate(tax.classes):
-        raws = [r for r, c in tax.mapping.items() if c == cls]
+        raws = [r for r, c in mapping.items() if c == cls]
         wlh = np.array([cats[r].size_wlh_mean_m for r in raws], dtype=np.float64)
         weight = np.array([cats[r].weight for r in raws], dtype=np.float64)
         w, length, h = ((weight / weight.sum())[:, None] * wlh).sum(axis=0)
@@ -271,9 +364,10 @@ def _class_sizes() -> NDArrayF64:
 
 def sim_lidar(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
     """SIMULATED CenterPoint-like 3D detections of one scene."""
-    tax = load_taxonomy(TAXONOMY)
+    taxonomy = profile_taxonomy(p)
+    tax = load_taxonomy(taxonomy)
     rng = scene_seed(seed, scene.scene_token)
-    ann, codes, has = _gt(scene)
+    ann, codes, has = _gt(scene, taxonomy)
     dist = ann.column("ego_dist_m").to_numpy()
     pts = ann.column("num_lidar_pts").to_numpy()
     recall = p["recall"] * np.exp(-dist / p["recall_range_m"])
@@ -309,19 +403,20 @@ def sim_lidar(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
                           _beta(rng, p["rare_fp_score"], j), c2, lwh[pick], yaw[pick], vel[pick]))
     # Background false positives.
     bs, bc, bxyz = _background(rng, scene, p["background_fp_per_sample"], p["max_range_m"],
-                               _class_freq(codes))
+                               _class_freq(codes, taxonomy))
     j = len(bs)
-    parts.append((bs, bc, _beta(rng, p["score_fp"], j), bxyz, _class_sizes()[bc],
+    parts.append((bs, bc, _beta(rng, p["score_fp"], j), bxyz, _class_sizes(taxonomy)[bc],
                   rng.uniform(-math.pi, math.pi, j), np.zeros((j, 2))))
     cat = [np.concatenate([part[i] for part in parts]) for i in range(7)]
-    return _detections_3d(scene, *cat)
+    return _detections_3d(scene, *cat, taxonomy=taxonomy)
 
 
 def sim_camera_3d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
     """SIMULATED FCOS3D-like monocular 3D detections: good classes, poor depth."""
-    tax = load_taxonomy(TAXONOMY)
+    taxonomy = profile_taxonomy(p)
+    tax = load_taxonomy(taxonomy)
     rng = scene_seed(seed + 3_000_003, scene.scene_token)
-    ann, codes, has = _gt(scene)
+    ann, codes, has = _gt(scene, taxonomy)
     dist = ann.column("ego_dist_m").to_numpy()
     vis = np.array(ann.column("visibility_level").to_pylist(), dtype=object)
     ok = has & (dist < p["max_range_m"])
@@ -351,13 +446,13 @@ def sim_camera_3d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
         cls[i] = tax.classes.index(sib[int(rng.integers(len(sib)))])
     score = _beta(rng, p["score_tp"], k)
     bs, bc, bxyz = _background(rng, scene, p["background_fp_per_sample"], p["max_range_m"],
-                               _class_freq(codes))
+                               _class_freq(codes, taxonomy))
     j = len(bs)
     parts = [(sample, cls, score, center, lwh, yaw, np.zeros((k, 2))),
-             (bs, bc, _beta(rng, p["score_fp"], j), bxyz, _class_sizes()[bc],
+             (bs, bc, _beta(rng, p["score_fp"], j), bxyz, _class_sizes(taxonomy)[bc],
               rng.uniform(-math.pi, math.pi, j), np.zeros((j, 2)))]
     cat = [np.concatenate([part[i] for part in parts]) for i in range(7)]
-    return _detections_3d(scene, *cat)
+    return _detections_3d(scene, *cat, taxonomy=taxonomy)
 
 
 def _project_own_sample(
@@ -385,9 +480,10 @@ def _project_own_sample(
 
 def sim_camera_2d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
     """SIMULATED DINO-like 2D detections in every camera image of one scene."""
-    tax = load_taxonomy(TAXONOMY)
+    taxonomy = profile_taxonomy(p)
+    tax = load_taxonomy(taxonomy)
     rng = scene_seed(seed + 2_000_003, scene.scene_token)
-    ann, codes, has = _gt(scene)
+    ann, codes, has = _gt(scene, taxonomy)
     q = float(p["quality"])
     lo, hi = p["recall_quality"]
     acc_lo, acc_hi = p["class_accuracy"]
@@ -398,7 +494,8 @@ def sim_camera_2d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
     cam_sample = cams.column("_sample").to_numpy(zero_copy_only=False).astype(np.int64)
     dist = ann.column("ego_dist_m").to_numpy()
     vis = ann.column("visibility_level").to_pylist()
-    rv = np.array([p["recall_by_visibility"].get(v, 0.5) if v else 0.5 for v in vis])
+    no_vis = float(p.get("recall_without_visibility", 0.5))  # a dataset without levels (AV2)
+    rv = np.array([p["recall_by_visibility"].get(v, 0.5) if v else no_vis for v in vis])
     keep = np.nonzero(has & (dist < p["max_range_m"]))[0]
     rows: dict[str, list[Any]] = {k: [] for k in ("sample", "cam", "cls", "score", "box")}
     if len(keep) and cams.num_rows:
@@ -435,7 +532,7 @@ def sim_camera_2d(scene: SceneInputs, seed: int, p: dict[str, Any]) -> pa.Table:
     x1, y1 = rng.uniform(0, 1, k) * (w - bw), rng.uniform(0, 1, k) * (hgt - bh)
     rows["sample"].append(cam_sample[c_fp])
     rows["cam"].append(c_fp)
-    rows["cls"].append(rng.choice(len(tax.classes), size=k, p=_class_freq(codes)))
+    rows["cls"].append(rng.choice(len(tax.classes), size=k, p=_class_freq(codes, taxonomy)))
     rows["score"].append(_beta(rng, p["score_fp"], k))
     rows["box"].append(np.column_stack([x1, y1, x1 + bw, y1 + bh]).reshape(k, 4))
     cam = np.concatenate(rows["cam"]).astype(np.int64)

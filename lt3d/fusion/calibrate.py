@@ -34,6 +34,13 @@ the key hashes the method and its preset, the input keys, the dataset fingerprin
 the grids and the evaluation preset). A second call with the same inputs reads it (``cached``).
 Its ``params`` are overrides for :func:`lt3d.fusion.fuse` or ``run_fuse(..., calibration=KEY)``.
 
+On an Argoverse 2 dataset (a method of the ``av2-lt3d`` taxonomy, ``mmlf-av2``) the same
+searches score with av2's own metric instead (:mod:`lt3d.fusion.calibration_av2`): a class's AP
+is ``evaluate_av2``'s AP of that category under the ``av2-lt3d`` preset (50 m, ROI), ``w``
+maximises av2's average AP, the classes are ordered by the train logs' box counts, and
+``before``/``after`` hold av2's average AP (``All``) and the means of the train-count groups
+that are not empty. The evaluation preset is part of the key, so the two never share one.
+
 The code is split by responsibility: :mod:`lt3d.fusion.calibration_artifact` (the key, the
 grids, the artifact's reading and writing), :mod:`lt3d.fusion.calibration_inputs` (the inputs
 read once, the class order) and :mod:`lt3d.fusion.calibration_search` (scoring candidates, the
@@ -65,6 +72,14 @@ from lt3d.fusion.calibration_artifact import (
     default_grid,
     load_calibration,
 )
+from lt3d.fusion.calibration_av2 import (
+    Av2FusionInputs,
+    Av2Scorer,
+    av2_class_order,
+    av2_group_maps,
+    av2_groups_of,
+    load_av2_inputs,
+)
 from lt3d.fusion.calibration_inputs import (
     FusionInputs,
     class_order,
@@ -73,9 +88,17 @@ from lt3d.fusion.calibration_inputs import (
     open_entries,
     split_class_counts,
 )
-from lt3d.fusion.calibration_search import Scorer, copy_params, tune_linear, tune_temperature
+from lt3d.fusion.calibration_search import (
+    CandidateScorer,
+    Scorer,
+    copy_params,
+    tune_linear,
+    tune_temperature,
+)
 from lt3d.fusion.params import resolve_params
 from lt3d.io.store import Store, write_json_atomic
+from lt3d.metrics.av2.config import Av2Preset, load_av2_preset
+from lt3d.metrics.presets import EvalPreset, preset_kind
 from lt3d.metrics.presets import load_preset as load_eval_preset
 
 __all__ = [
@@ -99,6 +122,13 @@ _Scorer = Scorer
 _split_class_counts = split_class_counts
 
 
+def default_eval_preset(taxonomy: str) -> str:
+    """The preset a calibration of a fusion taxonomy scores with: ``av2-lt3d`` or ``lt3d``."""
+    from lt3d.fusion.calibration_av2 import DEFAULT_PRESET
+
+    return DEFAULT_PRESET if load_av2_preset(DEFAULT_PRESET).taxonomy == taxonomy else "lt3d"
+
+
 def calibrate(
     method: str,
     dataset: str,
@@ -109,9 +139,10 @@ def calibrate(
     *,
     grid: Mapping[str, Any] | None = None,
     train_split: str = "mini_train",
-    inputs: FusionInputs | None = None,
+    inputs: FusionInputs | Av2FusionInputs | None = None,
     params: Mapping[str, Any] | None = None,
     force: bool = False,
+    eval_preset: str | None = None,
 ) -> CalibrationResult:
     """Calibrate a late-fusion method's per-class parameters on ``split`` (module docstring).
 
@@ -129,6 +160,11 @@ def calibrate(
         params: fixed overrides of the preset (e.g. ``{"w": 0.5}``) the tuning starts from and
             keeps; they are part of the key and of the artifact's ``params``.
         force: recompute even when the artifact is stored.
+        eval_preset: the evaluation preset the candidates are scored with (part of the key);
+            default ``lt3d``, or ``av2-lt3d`` for a method of the ``av2-lt3d`` taxonomy. An AV2
+            preset scores with av2's per-category AP on an ``lt3d ingest av2`` dataset
+            (:mod:`lt3d.fusion.calibration_av2`); ``before``/``after`` then hold av2's average
+            AP (``All``) and the train-split groups' means that are not empty.
 
     Returns:
         The artifact: ``params`` (overrides of the preset), ``steps`` (every value tried and its
@@ -149,19 +185,26 @@ def calibrate(
     g = check_grid(base.calibration, grid if grid is not None else default_grid(
         base.calibration))
     st = store if isinstance(store, Store) else Store(store)
+    preset_name = eval_preset or (inputs.preset.name if inputs is not None
+                                  else default_eval_preset(base.taxonomy))
+    av2 = preset_kind(preset_name) == "av2"
+    preset: EvalPreset | Av2Preset
     if inputs is not None:
         ds, lidar_entry, cam_entry = inputs.dataset, inputs.lidar_entry, inputs.camera_entry
-        eval_preset = inputs.preset
+        preset = inputs.preset
+        if av2 != isinstance(inputs, Av2FusionInputs) or preset.name != preset_name:
+            raise InputError(f"expected inputs loaded for the preset {preset_name!r}, got "
+                             f"{preset.name!r}", field="inputs")
     else:  # the manifests only, until the key is known not to be cached
         ds, _, lidar_entry, cam_entry = open_entries(st, dataset, lidar_key, camera_key)
-        eval_preset = load_eval_preset("lt3d")
+        preset = load_av2_preset(preset_name) if av2 else load_eval_preset(preset_name)
     if cam_entry is None or cam_entry.table != "detections_2d":
         raise InputError("expected a 2D detections entry to calibrate with", record=camera_key,
                          field="camera")
-    if load_eval_preset("lt3d").taxonomy != base.taxonomy:
+    if preset.taxonomy != base.taxonomy:
         raise InputError(f"expected the fusion taxonomy {base.taxonomy} to be evaluated",
                          field="taxonomy")
-    key, facts = calibration_key(method, ds, split, lidar_entry, cam_entry, eval_preset,
+    key, facts = calibration_key(method, ds, split, lidar_entry, cam_entry, preset,
                                  train_split, g, overrides)
     path = calibration_dir(st) / f"{key}.json"
     found = None if force else cached_artifact(path, st)
@@ -172,7 +215,9 @@ def calibrate(
         if found is not None:
             return found
         if inputs is None:
-            inputs = load_inputs(dataset, split, lidar_key, camera_key, st)
+            inputs = (load_av2_inputs(dataset, split, lidar_key, camera_key, st, preset_name)
+                      if av2 else load_inputs(dataset, split, lidar_key, camera_key, st,
+                                              preset_name))
         # The full fusion first: it validates the inputs (``fuse``'s errors) before any shortcut.
         prepared: tuple[pa.Table, api.LateData] | None = None
         if inputs.camera is not None:
@@ -184,18 +229,34 @@ def calibrate(
             fused = api.fuse_prepared(prepared[0], prepared[1], base).detections
         else:
             fused = inputs.fuse(method, overrides or None)
-        before = group_maps(inputs.evaluate(fused).summary)
-        order, counts, counted = class_order(inputs, train_split)
-        scorer = Scorer(method, inputs, overrides, prepared)
+        scorer: CandidateScorer
+        if isinstance(inputs, Av2FusionInputs):
+            groups = av2_groups_of(inputs, train_split)
+            av2_inputs = inputs
+
+            def maps(detections: pa.Table) -> dict[str, float]:
+                return av2_group_maps(av2_inputs.evaluate(detections), groups)
+
+            order, counts, counted = av2_class_order(inputs, train_split)
+            scorer = Av2Scorer(method, inputs, overrides, prepared)
+        else:
+            nus_inputs = inputs
+
+            def maps(detections: pa.Table) -> dict[str, float]:
+                return group_maps(nus_inputs.evaluate(detections).summary)
+
+            order, counts, counted = class_order(inputs, train_split)
+            scorer = Scorer(method, inputs, overrides, prepared)
+        before = maps(fused)
         if base.calibration == "temperature":
             tuned, steps = tune_temperature(scorer, base, order, g, overrides)
         else:
             tuned, steps = tune_linear(scorer, base, order, g, overrides)
         if prepared is not None:  # the tuned parameters change no match
             fused = api.fuse_prepared(prepared[0], prepared[1], resolve_params(method, tuned))
-            after = group_maps(inputs.evaluate(fused.detections).summary)
+            after = maps(fused.detections)
         else:
-            after = group_maps(inputs.evaluate(inputs.fuse(method, tuned)).summary)
+            after = maps(inputs.fuse(method, tuned))
         accepted = not after["All"] < before["All"]
         doc = {
             "schema": SCHEMA,
@@ -218,6 +279,10 @@ def calibrate(
             "lt3d_version": lt3d.__version__,
             "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         }
+        if isinstance(inputs, Av2FusionInputs):  # what the AV2 scores were (module docstring)
+            doc["metric"] = (f"av2 per-category AP of preset {preset_name} (evaluate_av2); "
+                             "All: av2's average AP over the categories")
+            doc["groups"] = groups
         write_json_atomic(path, doc)
         log.info("%s: computed (All mAP %.4f -> %.4f, %d candidates, %.1f s)", key, before["All"],
                  after["All"], scorer.candidates, doc["runtime_s"])

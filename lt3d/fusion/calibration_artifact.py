@@ -25,6 +25,7 @@ from lt3d.detections.cache import CacheEntry, canonical_json
 from lt3d.errors import InputError, UnknownName
 from lt3d.fusion.params import resolve_params
 from lt3d.io.store import Dataset, Store
+from lt3d.metrics.av2.config import Av2Preset
 from lt3d.metrics.presets import EvalPreset
 
 log = logging.getLogger(__name__)
@@ -178,7 +179,7 @@ def calibration_key(
     split: str,
     lidar_entry: CacheEntry,
     camera_entry: CacheEntry | None,
-    preset: EvalPreset,
+    preset: EvalPreset | Av2Preset,
     train_split: str,
     grid: Mapping[str, Any],
     params: Mapping[str, Any] | None = None,
@@ -186,6 +187,9 @@ def calibration_key(
     """The artifact key and the facts it hashes (``params``: the fixed overrides, if any).
 
     Only manifests and presets go in: a cached calibration is found without reading any table.
+    The evaluation preset is named with its version and hash; an AV2 one (``av2-lt3d``) also
+    with its kind, so an AV2 calibration never shares a key with a nuScenes one (whose facts
+    are as they were: their keys do not change).
     """
     base = resolve_params(method, params)
     p = preset
@@ -200,7 +204,8 @@ def calibration_key(
         "lidar": lidar_entry.key,
         "camera": camera_entry.key if camera_entry else None,
         "grid": dict(grid),
-        "eval_preset": {"name": p.name, "version": p.version, "config_hash": p.config_hash()},
+        "eval_preset": {"name": p.name, "version": p.version, "config_hash": p.config_hash(),
+                        **({"kind": "av2"} if isinstance(p, Av2Preset) else {})},
     }
     if params:
         facts["params"] = json.loads(canonical_json(dict(params)))

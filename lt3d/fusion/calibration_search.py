@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from dataclasses import replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -270,6 +270,23 @@ class Scorer:
         return float(res.summary["mean_ap"])
 
 
+class CandidateScorer(Protocol):
+    """What the searches need of a scorer (:class:`Scorer`; on AV2, ``Av2Scorer``)."""
+
+    method: str
+    npos: dict[str, int]
+    candidates: int
+
+    def has_detections(self, cls: str) -> bool:
+        """Whether the split has a LiDAR or camera detection of ``cls``."""
+
+    def class_ap(self, params: Mapping[str, Any], cls: str) -> float:
+        """The AP of class ``cls`` with the candidate overrides ``params``."""
+
+    def mean_ap(self, params: Mapping[str, Any]) -> float:
+        """The mean AP over all classes with the candidate overrides ``params``."""
+
+
 def copy_params(params: Mapping[str, Any]) -> dict[str, Any]:
     """A copy of overrides, per-class tables copied too."""
     return {k: dict(v) if isinstance(v, Mapping) else v for k, v in params.items()}
@@ -285,7 +302,8 @@ def _with(params: Mapping[str, Any], table: str, cls: str | None, value: float) 
 
 
 def tune_temperature(
-    scorer: Scorer, base: FusionParams, order: list[str], grid: Mapping[str, list[float]],
+    scorer: CandidateScorer, base: FusionParams, order: list[str],
+    grid: Mapping[str, list[float]],
     initial: Mapping[str, Any],
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The temperature search (module docstring): the tuned overrides and every step."""
@@ -334,7 +352,8 @@ def tune_temperature(
 
 
 def tune_linear(
-    scorer: Scorer, base: FusionParams, order: list[str], grid: Mapping[str, Any],
+    scorer: CandidateScorer, base: FusionParams, order: list[str],
+    grid: Mapping[str, Any],
     initial: Mapping[str, Any],
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The linear-factor hill-climb (module docstring): the tuned overrides and steps."""

@@ -68,7 +68,7 @@ def calibrate(
     console.print(f"calibration {res.key}: {res.status} ({a['candidates']} candidates, "
                   f"{a['runtime_s']:.1f} s), {'accepted' if a['accepted'] else 'rejected'}")
     before, after = res.before, res.after
-    for g in ("All", "Many", "Medium", "Few"):
+    for g in (g for g in ("All", "Many", "Medium", "Few") if g in before and g in after):
         console.print(f"  {g:<6} mAP {100 * before[g]:.2f} -> {100 * after[g]:.2f}")
     console.print(json.dumps(res.params, sort_keys=True), soft_wrap=True, highlight=False)
     console.print(f"artifact {res.path}", soft_wrap=True, highlight=False)

@@ -2,7 +2,9 @@
 
 A sample's points are those of its key-frame ``LIDAR_TOP`` record in the ``sensors`` table
 (``file_path``, relative to the dataset root): the nuScenes ``.pcd.bin`` encoding, float32
-``(x, y, z, intensity, ring)`` per point, LiDAR sensor frame. Only ``x, y, z`` are returned.
+``(x, y, z, intensity, ring)`` per point, LiDAR sensor frame; or, for an AV2 dataset, the sweep's
+``.feather`` table (ego frame, which its row's identity extrinsic makes the sensor frame:
+:func:`lt3d.io.av2.sweeps.read_sweep_xyz`). Only ``x, y, z`` are returned.
 """
 
 from __future__ import annotations
@@ -74,5 +76,14 @@ def load_points(dataroot: Path, sensors: pa.Table, samples: list[str]) -> dict[s
         if s not in where:
             raise InputError(f"expected a {LIDAR_CHANNEL} row for the sample (its point cloud)",
                              file="sensors", record=s, field="channel")
-        out[s] = read_pcd_bin(Path(dataroot) / where[s], record=s)
+        out[s] = read_points(Path(dataroot) / where[s], record=s)
     return out
+
+
+def read_points(path: Path, *, record: str | None = None) -> NDArrayF64:
+    """The (N, 3) points of a LiDAR file, by its encoding (``.feather``: AV2; else ``.pcd.bin``)."""
+    if path.suffix == ".feather":
+        from lt3d.io.av2.sweeps import read_sweep_xyz
+
+        return read_sweep_xyz(path, record=record)
+    return read_pcd_bin(path, record=record)

@@ -84,6 +84,15 @@ class Dataset:
         """Content hash of the dataset's tables."""
         return str(self.manifest["fingerprint"])
 
+    def class_column(self, taxonomy: str) -> str:
+        """The ``annotations`` column holding the classes of ``taxonomy``.
+
+        ``class_<taxonomy with _>``, unless the manifest's ``class_columns`` names another
+        (an AV2 dataset keeps its ``av2-lt3d`` classes in ``class_nuscenes_lt3d``).
+        """
+        named = (self.manifest.get("class_columns") or {}).get(taxonomy)
+        return str(named) if named else f"class_{taxonomy.replace('-', '_')}"
+
     def table_path(self, table: str) -> Path:
         """Path of one of the dataset's Parquet tables."""
         if table not in DATASET_TABLES:

@@ -47,19 +47,23 @@ class DatasetSummary:
         }
 
 
-def summarize(dataset: Dataset, taxonomy: str = "nuscenes-lt3d") -> DatasetSummary:
+def summarize(dataset: Dataset, taxonomy: str | None = "nuscenes-lt3d") -> DatasetSummary:
     """Count scenes, samples and annotations per split, and annotations per class and split.
+
+    ``taxonomy`` None: the dataset's first taxonomy (``av2-lt3d`` for an AV2 dataset).
 
     Raises:
         UnknownName: no such taxonomy, or the dataset has no class column of it.
     """
-    tax = load_taxonomy(taxonomy)
     known = dataset.manifest.get("taxonomies")
+    if taxonomy is None:
+        taxonomy = str(known[0]) if isinstance(known, list) and known else "nuscenes-lt3d"
+    tax = load_taxonomy(taxonomy)
     if isinstance(known, list) and taxonomy not in known:
         raise UnknownName(
             f"dataset {dataset.name!r}: expected one of its taxonomies {known}, got {taxonomy!r}"
         )
-    col = f"class_{taxonomy.replace('-', '_')}"
+    col = dataset.class_column(taxonomy)
     con = duckdb.connect()
     try:
         params = {

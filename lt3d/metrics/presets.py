@@ -100,18 +100,40 @@ def available_presets() -> tuple[str, ...]:
     return tuple(sorted(f.name.removesuffix(".toml") for f in files if f.name.endswith(".toml")))
 
 
-@cache
-def load_preset(name: str) -> EvalPreset:
-    """Load a shipped evaluation preset by name.
+def _preset_doc(name: str) -> dict[str, Any]:
+    if name not in available_presets():
+        raise UnknownName(f"unknown preset {name!r}; expected one of {list(available_presets())}")
+    return tomllib.loads(
+        resources.files("lt3d.metrics").joinpath("presets", f"{name}.toml").read_text()
+    )
+
+
+def preset_kind(name: str) -> str:
+    """The kind of a shipped preset, its file's ``kind`` key.
+
+    ``nuscenes`` (nuScenes-style, :class:`EvalPreset`: ``nuscenes``, ``lt3d``) or ``av2``
+    (:class:`~lt3d.metrics.av2.config.Av2Preset`: ``av2``, ``av2-lt3d``).
 
     Raises:
         UnknownName: no preset of that name.
     """
-    if name not in available_presets():
-        raise UnknownName(f"unknown preset {name!r}; expected one of {list(available_presets())}")
-    doc = tomllib.loads(
-        resources.files("lt3d.metrics").joinpath("presets", f"{name}.toml").read_text()
-    )
+    return str(_preset_doc(name).get("kind", "nuscenes"))
+
+
+@cache
+def load_preset(name: str) -> EvalPreset:
+    """Load a shipped nuScenes-style evaluation preset by name.
+
+    Raises:
+        UnknownName: no preset of that name, or an AV2 preset (load it with
+            :func:`lt3d.metrics.av2.config.load_av2_preset`).
+    """
+    doc = _preset_doc(name)
+    if doc.get("kind", "nuscenes") != "nuscenes":
+        raise UnknownName(
+            f"preset {name!r} is of kind {doc['kind']!r}, not a nuScenes-style preset; "
+            f"expected one of {[n for n in available_presets() if preset_kind(n) == 'nuscenes']}"
+        )
     return EvalPreset(
         name=str(doc["name"]),
         version=int(doc["version"]),

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import lt3d
-from lt3d.config import BenchmarkConfig
+from lt3d.config import BenchmarkConfig, av2_splits, is_av2_source
 from lt3d.errors import LT3DError
 from lt3d.fusion.params import resolve_params
 from lt3d.io.store import Store
@@ -55,8 +55,12 @@ def plan(cfg: BenchmarkConfig, run_id: str = "", force: Sequence[str] = ()) -> l
     ``force``: stages or steps to recompute even when their artifacts are stored.
     """
     common = {"_config": cfg.name}
-    steps = [Step("ingest", "ingest", {}, {**common, "dataset": cfg.dataset.name,
-                                           "source": cfg.dataset.source.model_dump(mode="json")})]
+    ingest_params = {**common, "dataset": cfg.dataset.name,
+                     "source": cfg.dataset.source.model_dump(mode="json")}
+    if is_av2_source(cfg.dataset.source):  # every AV2 split the config names, in one dataset
+        av2 = av2_splits(cfg)
+        ingest_params["split"] = av2[0] if len(av2) == 1 else list(av2)
+    steps = [Step("ingest", "ingest", {}, ingest_params)]
     ev, cal = cfg.splits.evaluate, cfg.splits.calibrate
     roles_eval = {"lidar"} | {_CAMERA_ROLE[k] for m in cfg.fusion.methods
                               if (k := method_kind(m)) in _CAMERA_ROLE}

@@ -54,21 +54,24 @@ def method_table(rows: list[dict[str, Any]], title: str) -> Table:
     """The method table (mAP figures in percent).
 
     Columns: the method, ``detections`` (when the rows say whether they are simulated), the
-    :data:`HEADLINE` figures, then any other figure the rows carry (``nuScenes mAP`` ...), in
-    the order the rows give them.
+    :data:`HEADLINE` figures (CDS for NDS when the rows are an AV2 preset's), then any other
+    figure the rows carry (``nuScenes mAP`` ...), in the order the rows give them.
     """
+    headline: tuple[str, ...] = HEADLINE
+    if rows and any("CDS" in r for r in rows) and not any("NDS" in r for r in rows):
+        headline = tuple("CDS" if c == "NDS" else c for c in HEADLINE)  # AV2 presets
     extra = list(dict.fromkeys(k for r in rows for k in r
-                               if k not in (*HEADLINE, "method", "detections")))
+                               if k not in (*headline, "method", "detections")))
     sims = any("detections" in r for r in rows)
     t = Table(title=title, title_justify="left")
     t.add_column("method")
     if sims:
         t.add_column("detections")
-    for c in (*HEADLINE, *extra):
+    for c in (*headline, *extra):
         t.add_column(c.replace("mAP_H ", "mAP_H@"), justify="right")
     for r in rows:
         sim = [str(r.get("detections", "-"))] if sims else []
-        t.add_row(str(r["method"]), *sim, *[_pct(r.get(c)) for c in (*HEADLINE, *extra)])
+        t.add_row(str(r["method"]), *sim, *[_pct(r.get(c)) for c in (*headline, *extra)])
     return t
 
 
@@ -285,9 +288,11 @@ def _empty_groups(eval_dir: Path, summary: dict[str, Any]) -> list[str]:
     """The frequency groups with no GT in an evaluation (its ``eval_gt.parquet``)."""
     import pyarrow.parquet as pq
 
+    from lt3d.pipeline.summary import is_av2_summary
+
     path = eval_dir / "eval_gt.parquet"
     groups = summary.get("groups") or {}
-    if not path.is_file() or not groups:
+    if not path.is_file() or not groups or is_av2_summary(summary):
         return []
     have = set(pq.read_table(path, columns=["class_name"]).column("class_name").to_pylist())
     return [g for g in ("Many", "Medium", "Few")
@@ -320,6 +325,10 @@ def _rows(info: dict[str, Any], st: Any) -> list[dict[str, Any]]:
                 for g in _empty_groups(ev, summary):
                     figures[g] = float("nan")
                 row.update(figures)
+            elif "average" in summary and "nd_score" not in summary:  # an AV2 preset
+                label = _PRESET_LABELS.get(preset, preset)
+                row[f"{label} mAP"] = float(summary["average"]["AP"])
+                row[f"{label} CDS"] = float(summary["average"]["CDS"])
             else:
                 label = _PRESET_LABELS.get(preset, preset)
                 row[f"{label} mAP"] = float(summary["mean_ap"])

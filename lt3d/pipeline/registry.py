@@ -30,6 +30,7 @@ import lt3d
 from lt3d.errors import LT3DError, UnknownName
 from lt3d.io import faults
 from lt3d.io.store import Store
+from lt3d.pipeline.summary import is_av2_summary
 
 REGISTRY_FILE = "registry.duckdb"
 #: How long a registry open is retried while another process holds the file (seconds).
@@ -72,8 +73,11 @@ def flatten_summary(summary: Mapping[str, Any]) -> list[tuple[Any, ...]]:
     ``map`` (lca: the mean over classes), ``group_map`` (group, lca; groups All/Many/Medium/Few
     where the preset has them), ``nds``, the TP errors per class (``trans_err`` ... at lca 0)
     and their class means (class null), and ``tp_score`` per error (class = the error's name).
-    Presets without a hierarchy give their plain APs at lca 0.
+    Presets without a hierarchy give their plain APs at lca 0. An AV2 preset's summary:
+    :func:`flatten_av2_summary`.
     """
+    if is_av2_summary(summary):
+        return flatten_av2_summary(summary)
     rows: list[tuple[Any, ...]] = []
     levels = summary.get("hierarchy") or {"LCA0": {k: summary[k] for k in (
         "label_aps", "mean_dist_aps", "mean_ap")}}
@@ -98,6 +102,62 @@ def flatten_summary(summary: Mapping[str, Any]) -> list[tuple[Any, ...]]:
     for name, v in sorted(summary.get("tp_scores", {}).items()):
         rows.append(("tp_score", name, None, 0, None, _num(v)))
     rows.append(("nds", None, None, None, None, _num(summary["nd_score"])))
+    return rows
+
+
+#: The per-category figures of an AV2 summary and their metric names here.
+AV2_METRICS = (("AP", "ap_mean"), ("ATE", "ate"), ("ASE", "ase"), ("AOE", "aoe"), ("CDS", "cds"))
+
+
+def flatten_av2_summary(summary: Mapping[str, Any]) -> list[tuple[Any, ...]]:
+    """An AV2 preset's summary as :func:`flatten_summary` rows (unrounded values).
+
+    Per category at lca 0: ``ap`` per threshold (``ap_by_threshold``), ``ap_mean`` (av2's AP,
+    the mean over its thresholds), ``ate``,
+    ``ase``, ``aoe``, ``cds``; their averages with class null (``map`` for the AP). With a
+    hierarchy (``av2-lt3d``): LCA 1 and 2 as ``ap_mean`` / ``map`` at lca 1, 2, and LCA 0 as
+    ``ap_h`` / ``map_h`` at lca 0 (the hierarchy's LCA 0 AP is not av2's AP); ``group_map`` per
+    group and level where the summary has groups.
+    """
+    rows: list[tuple[Any, ...]] = []
+    by_threshold: Mapping[str, Any] = summary.get("ap_by_threshold") or {}
+    for cls, figures in sorted(summary["categories"].items()):
+        for th, v in sorted((by_threshold.get(cls) or {}).items(), key=lambda kv: float(kv[0])):
+            rows.append(("ap", cls, None, 0, float(th), _num(v)))
+        for key, metric in AV2_METRICS:
+            if key in figures:
+                rows.append((metric, cls, None, 0, None, _num(figures[key])))
+    avg = summary["average"]
+    for key, metric in AV2_METRICS:
+        if key in avg:
+            rows.append(("map" if key == "AP" else metric, None, None, 0, None, _num(avg[key])))
+    for level, block in sorted((summary.get("hierarchy") or {}).items()):
+        lca = int(str(level).removeprefix("LCA"))
+        aps = {c: v for c, v in (block.get("label_aps") or {}).items()}
+        ap, mean = ("ap_h", "map_h") if lca == 0 else ("ap_mean", "map")
+        vals = []
+        for cls, v in sorted(aps.items()):
+            if isinstance(v, Mapping):  # per threshold
+                for th, x in sorted(v.items(), key=lambda kv: float(kv[0])):
+                    rows.append(("ap_h" if lca == 0 else "ap", cls, None, lca, float(th),
+                                 _num(x)))
+                v = sum(_num(x) for x in v.values()) / len(v) if v else None
+            rows.append((ap, cls, None, lca, None, _num(v)))
+            vals.append(_num(v))
+        m = block.get("mean_ap")
+        if m is None and vals:
+            m = sum(vals) / len(vals)
+        if m is not None:
+            rows.append((mean, None, None, lca, None, _num(m)))
+    groups: Mapping[str, Any] = summary.get("groups") or {}
+    for k, v in sorted(groups.items()):
+        if not isinstance(v, Mapping):
+            continue
+        for kk, x in sorted(v.items()):
+            # {group: {LCAk: m}} or {LCAk: {group: m}}
+            group, level = (kk, k) if str(k).startswith("LCA") else (k, kk)
+            if str(level).startswith("LCA") and isinstance(x, int | float):
+                rows.append(("group_map", None, group, int(str(level)[3:]), None, _num(x)))
     return rows
 
 

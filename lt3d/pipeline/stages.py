@@ -37,6 +37,7 @@ from lt3d.errors import InputError, LT3DError
 from lt3d.io import faults
 from lt3d.io.schemas import SCHEMA_VERSION
 from lt3d.io.store import Store, remove_dir, write_json_atomic
+from lt3d.pipeline.summary import is_av2_summary
 
 log = logging.getLogger(__name__)
 
@@ -176,7 +177,46 @@ def _ingest_inputs(params: Mapping[str, Any]) -> dict[str, Any]:
             inputs["splits"] = _splits_digest(Path(source["splits"]))
     if source["kind"] == "mcap":
         inputs.update(_mcap_digests(source))
+    if source["kind"] == "av2":
+        inputs["files"] = _av2_digest(Path(source["dataroot"]), _av2_split_list(params),
+                                      source.get("logs"))
+    if "split" in params:  # the AV2 split, or the list of them (lt3d ingest av2 --split ...)
+        split = params["split"]
+        inputs["split"] = str(split) if isinstance(split, str) else [str(s) for s in split]
     return inputs
+
+
+def _av2_split_list(params: Mapping[str, Any]) -> list[str]:
+    """The AV2 splits an ingest step ingests (``split``: one name, or a list of them)."""
+    split = params["split"]
+    return [str(split)] if isinstance(split, str) else [str(s) for s in split]
+
+
+def _av2_digest(root: Path, splits: list[str], logs: Any) -> str:
+    """Digest of AV2 splits' annotation, pose, calibration and map files (not the sensors).
+
+    One split gives the digest it always had (the files' paths relative to ``root`` name their
+    split); several are digested one after another into the same hash.
+    """
+    digest = hashlib.sha256()
+    for split in splits:
+        folder = root / split
+        if not folder.is_dir():
+            raise InputError(f"expected the AV2 split folder {split!r}", file=str(folder),
+                             field="dataset.source.dataroot")
+        names = sorted(logs) if logs else sorted(d.name for d in folder.iterdir() if d.is_dir())
+        for log_id in names:
+            log_dir = folder / log_id
+            files = [log_dir / "annotations.feather", log_dir / "city_SE3_egovehicle.feather",
+                     *sorted((log_dir / "calibration").glob("*.feather")),
+                     *sorted((log_dir / "map").glob("*"))]
+            for f in files:
+                if f.is_file():
+                    digest.update(f"{f.relative_to(root)}\0".encode())
+                    with f.open("rb") as fh:
+                        while chunk := fh.read(1 << 22):
+                            digest.update(chunk)
+    return digest.hexdigest()[:16]
 
 
 def _mcap_digests(source: Mapping[str, Any]) -> dict[str, Any]:
@@ -253,7 +293,20 @@ def ingest(step: Step, upstream: Upstream, store: Store) -> StageResult:
             return _result(step, store, p, key, "cached", t0, inputs,
                            {"dataset": name, "fingerprint": hit})
         source = dict(p["source"])
-        if source["kind"] == "synth":
+        if source["kind"] == "synth" and source.get("format") == "av2":
+            from lt3d.io.av2.ingest import ingest_av2
+
+            final = _synth_av2_source(store, key, source, force)
+            ingest_av2(final, _av2_split_list(p), store, name=name)
+            res = None
+        elif source["kind"] == "av2":
+            from lt3d.io.av2.ingest import ingest_av2
+
+            logs = source.get("logs")
+            ingest_av2(source["dataroot"], _av2_split_list(p), store, name=name,
+                       logs=list(logs) if logs else None)
+            res = None
+        elif source["kind"] == "synth":
             final = _synth_source(step, store, key, source, force)
             version = json.loads((final / "lt3d_synth.json").read_text())["version"]
             res = ingest_nuscenes(final, version, store, name=name)
@@ -350,6 +403,36 @@ def _synth_source(step: Step, store: Store, key: str, source: Mapping[str, Any],
     return final
 
 
+def _synth_av2_source(store: Store, key: str, source: Mapping[str, Any], force: bool) -> Path:
+    """The committed AV2-format synthetic source of ``key`` (:mod:`lt3d.synth.av2`).
+
+    Generated in one piece into a staging folder, recorded and committed (the caller holds the
+    dataset's lock); a source whose files differ from their record is generated again.
+    """
+    from lt3d.io.integrity import record_files, verify
+    from lt3d.io.store import commit_dir
+    from lt3d.synth.av2 import generate_av2
+
+    final = store.root / "sources" / key
+    if (final / "lt3d_synth.json").is_file() and not force:
+        problems = verify(final)
+        if not problems:
+            return final
+        log.warning("source %s is damaged (%s); generating it again", key,
+                    "; ".join(problems[:3]))
+    partial = _synth_partial(store, key)
+    if partial.exists():
+        shutil.rmtree(partial)
+    args = _synth_args(source)
+    generate_av2(partial, logs=args["scenes"], sweeps_per_log=args["samples_per_scene"],
+                 seed=args["seed"], val_logs=args["val_scenes"],
+                 instances_per_log=args["instances_per_scene"],
+                 metadata_only=args["metadata_only"])
+    record_files(partial)
+    commit_dir(partial, final)
+    return final
+
+
 def _synth_args(source: Mapping[str, Any]) -> dict[str, Any]:
     """The :func:`lt3d.synth.generate.generate` size arguments of a synthetic source."""
     val, per_scene = source.get("val_scenes"), source.get("instances_per_scene")
@@ -398,8 +481,9 @@ def ingest_scenes(step: Step, upstream: Upstream, store: Store) -> list[str]:
     None for a nuScenes source (a version is one set of JSON tables, ingested as one task) or
     when the source exists.
     """
-    if step.params["source"]["kind"] != "synth":
-        return []
+    source = step.params["source"]
+    if source["kind"] != "synth" or source.get("format") == "av2":
+        return []  # an AV2-format world is written in one piece (_synth_av2_source)
     key, jobs = _synth_jobs(step, store)
     if (store.root / "sources" / key / "lt3d_synth.json").is_file():
         return []
@@ -432,17 +516,20 @@ def _detector_job(step: Step, upstream: Upstream, store: Store) -> tuple[Any, ..
     from lt3d.detections.cache import DetectorSpec
     from lt3d.detectors.registry import get_detector
     from lt3d.detectors.scene import load_scene
-    from lt3d.detectors.sim import TAXONOMY
+    from lt3d.detectors.sim import detector_params, taxonomy_of_dataset
 
     p = step.params
     ds = store.open_dataset(upstream["dataset"].ref["dataset"])
     reg = get_detector(str(p["name"]))
-    params = reg.params(dict(p.get("params") or {}))
+    taxonomy = taxonomy_of_dataset(ds)
+    params, version = detector_params(reg, dict(p.get("params") or {}), taxonomy)
     seed = int(p.get("seed", 0))
+    # learned detectors: the weights' digest and the model config, not paths (as run_detector)
+    weights, key_params = reg.identity(params) if reg.identity is not None else (None, params)
     spec = DetectorSpec(
-        name=str(p["name"]), version=str(reg.version),
-        config={"params": params, "seed": seed, "simulated": reg.simulated},
-        taxonomy=TAXONOMY, kind="3d" if reg.table == "detections_3d" else "2d",
+        name=str(p["name"]), version=version,
+        config={"params": key_params, "seed": seed, "simulated": reg.simulated},
+        weights=weights, taxonomy=taxonomy, kind="3d" if reg.table == "detections_3d" else "2d",
         modality="lidar" if reg.modality == "lidar" else "camera",
     )
 
@@ -579,17 +666,19 @@ def evaluate(step: Step, upstream: Upstream, store: Store) -> StageResult:
     """Evaluate a method's 3D detections under a preset into ``<store>/evaluations/<key>/``.
 
     ``ref``: ``path``, ``method``, ``preset``, ``detections`` (the evaluated key) and the
-    headline figures (``summary``: All/Many/Medium/Few, mAP_H, NDS) for the run table.
+    headline figures (``summary``: All/Many/Medium/Few, mAP_H, NDS) for the run table. An AV2
+    preset (``av2``, ``av2-lt3d``) runs :func:`lt3d.metrics.av2.run.run_evaluate_av2` on the
+    dataset's split, with the per-box tables and without the nuScenes-style breakdowns.
     """
-    from lt3d.metrics.presets import load_preset
     from lt3d.metrics.run import run_evaluate
 
     t0 = time.perf_counter()
     p = step.params
     det = upstream["detections"]
     ds = store.open_dataset(upstream["dataset"].ref["dataset"])
-    preset = load_preset(str(p["preset"]))
-    breakdowns = tuple(p.get("breakdowns") or ())
+    preset, av2 = _eval_preset(str(p["preset"]))
+    # the breakdowns are the nuScenes-style evaluator's (an AV2 preset has none)
+    breakdowns = () if av2 else tuple(p.get("breakdowns") or ())
     inputs = {"detections": det.key, "preset": preset.name, "preset_config": preset.config_hash(),
               "dataset": ds.fingerprint[:16], "split": p["split"],
               "breakdowns": ",".join(breakdowns), "version": STAGE_VERSIONS["evaluate"]}
@@ -603,11 +692,16 @@ def evaluate(step: Step, upstream: Upstream, store: Store) -> StageResult:
                 status = "computed"
                 if final.exists() and not (final / "metrics_summary.json").is_file():
                     remove_dir(final)  # damaged beyond what replacing an evaluation allows
-                run_evaluate(det.key, ds.name, str(p["split"]), preset.name, final, store,
-                             breakdowns, manifest={
-                                 "key": key, "inputs": inputs, "method": p["method"],
-                                 "lt3d_version": lt3d.__version__,
-                                 "schema_version": SCHEMA_VERSION})
+                manifest = {"key": key, "inputs": inputs, "method": p["method"],
+                            "lt3d_version": lt3d.__version__, "schema_version": SCHEMA_VERSION}
+                if av2:  # lt3d.metrics.av2.run: the cached boxes taken to their sweeps' frames
+                    from lt3d.metrics.av2.run import run_evaluate_av2
+
+                    run_evaluate_av2(det.key, preset.name, final, dataset=ds.name,
+                                     split=str(p["split"]), store=store, manifest=manifest)
+                else:
+                    run_evaluate(det.key, ds.name, str(p["split"]), preset.name, final, store,
+                                 breakdowns, manifest=manifest)
     summary = json.loads((final / "metrics_summary.json").read_text())
     return _result(step, store, p, key, status, t0, inputs, {
         "path": str(final), "method": p["method"], "preset": preset.name,
@@ -616,8 +710,61 @@ def evaluate(step: Step, upstream: Upstream, store: Store) -> StageResult:
     })
 
 
+def _eval_preset(name: str) -> tuple[Any, bool]:
+    """The evaluation preset ``name`` (nuScenes-style or AV2) and whether it is an AV2 one."""
+    from lt3d.metrics.presets import load_preset, preset_kind
+
+    if preset_kind(name) == "av2":
+        from lt3d.metrics.av2.config import load_av2_preset
+
+        return load_av2_preset(name), True
+    return load_preset(name), False
+
+
+def _mean(values: Any) -> float | None:
+    """The mean of numbers (a table of numbers counts as its own mean); None for none."""
+    vals = [_mean(v.values()) if isinstance(v, Mapping) else v for v in values]
+    nums = [float(v) for v in vals if v is not None]
+    return sum(nums) / len(nums) if nums else None
+
+
+def av2_headline(summary: Mapping[str, Any]) -> dict[str, float | None]:
+    """The headline figures of an AV2 summary (:func:`headline`'s keys, CDS for NDS).
+
+    ``All``: the average AP (``average.AP``, av2's mean over the categories); Many / Medium /
+    Few: the groups' mAP at LCA 0 where the summary has groups (``av2-lt3d``); mAP_H at LCA 1
+    and 2: the mean of the level's ``label_aps`` (or its ``mean_ap``); ``CDS``: the average CDS.
+    """
+    avg = summary["average"]
+    out: dict[str, float | None] = {"All": float(avg["AP"])}
+    groups: Mapping[str, Any] = summary.get("groups") or {}
+    if groups and all(str(k).startswith("LCA") for k in groups):  # {level: {group: mAP}}
+        groups = {g: {lv: row[g] for lv, row in groups.items() if g in row}
+                  for g in ("All", "Many", "Medium", "Few")}
+    for g in ("Many", "Medium", "Few"):
+        v = groups.get(g)
+        v = v.get("LCA0") if isinstance(v, Mapping) else v
+        out[g] = float(v) if v is not None else None
+    hier: Mapping[str, Any] = summary.get("hierarchy") or {}
+    for level in ("LCA1", "LCA2"):
+        block = hier.get(level)
+        if not isinstance(block, Mapping):
+            out[f"mAP_H {level}"] = None
+        elif block.get("mean_ap") is not None:
+            out[f"mAP_H {level}"] = float(block["mean_ap"])
+        else:
+            out[f"mAP_H {level}"] = _mean((block.get("label_aps") or {}).values())
+    out["CDS"] = float(avg["CDS"]) if avg.get("CDS") is not None else None
+    return out
+
+
 def headline(summary: Mapping[str, Any]) -> dict[str, float | None]:
-    """All/Many/Medium/Few mAP (LCA0), mAP_H at LCA1/LCA2 and NDS of a summary."""
+    """All/Many/Medium/Few mAP (LCA0), mAP_H at LCA1/LCA2 and NDS of a summary.
+
+    An AV2 preset's summary: :func:`av2_headline` (CDS instead of NDS).
+    """
+    if is_av2_summary(summary):
+        return av2_headline(summary)
     out: dict[str, float | None] = {}
     groups = summary.get("groups") or {}
     for g in ("All", "Many", "Medium", "Few"):

@@ -26,9 +26,14 @@ it yet):
   IoU or distance); joins ``fused`` on ``(detector_key, sample_token, detection_index)``
   (suppressed rows have no fused row). Fused entries made before provenance was stored have no
   rows here;
-* ``evaluations``: one row per ``<store>/evaluations/<key>/`` (from ``metrics_summary.json``);
+* ``evaluations``: one row per ``<store>/evaluations/<key>/`` (from ``metrics_summary.json``;
+  an AV2 preset's: ``mean_ap`` and ``cds`` are av2's averages, ``nd_score`` is null; its
+  per-box tables, in av2's layout, are the ``av2_eval_*`` views below);
 * ``evaluation_class_ranges``: per evaluation and class, the preset's evaluation range (``cfg.
   class_range``: the GT and predictions beyond it were filtered out);
+* ``av2_eval_detections``, ``av2_eval_gt``: the per-box tables of the AV2 presets' evaluations
+  (``evaluation_key`` first; the input rows' keys, ``is_evaluated``, the matched row, the TP
+  errors; the per-threshold columns are left out);
 * ``eval_detections``, ``eval_gt``, ``eval_details`` and ``breakdown_confusion``,
   ``breakdown_distance``, ``breakdown_visibility``, ``breakdown_superclass``: the evaluation
   tables, ``evaluation_key`` first, union over every evaluation;
@@ -76,6 +81,7 @@ from lt3d.errors import LT3DError
 from lt3d.io.integrity import verify
 from lt3d.io.schemas import schema_of
 from lt3d.io.store import DATASET_TABLES, Store
+from lt3d.pipeline.summary import is_av2_summary, preset_info
 from lt3d.taxonomy import available_taxonomies, load_taxonomy
 
 log = logging.getLogger(__name__)
@@ -94,10 +100,24 @@ EVAL_TABLES = {
     "breakdown_visibility": "breakdown_visibility",
     "breakdown_superclass": "breakdown_superclass",
 }
+#: The per-box tables of the AV2 presets' evaluations (lt3d.metrics.av2.run), by view: their
+#: columns that do not depend on the preset's thresholds (the ``tp_<t>`` / ``picked_<t>``
+#: columns are left out).
+_AV2_KEYS = [("sample_token", pa.string()), ("log_id", pa.string()),
+             ("timestamp_ns", pa.int64()), ("category", pa.string())]
+AV2_EVAL_TABLES = {
+    "av2_eval_detections": ("eval_detections", pa.schema([
+        *_AV2_KEYS, ("score", pa.float64()), ("row", pa.int64()), ("is_evaluated", pa.bool_()),
+        ("ATE", pa.float64()), ("ASE", pa.float64()), ("AOE", pa.float64()),
+        ("gt_row", pa.int64()), ("dist_m", pa.float64())])),
+    "av2_eval_gt": ("eval_gt", pa.schema([
+        *_AV2_KEYS, ("num_interior_pts", pa.int64()), ("row", pa.int64()),
+        ("is_evaluated", pa.bool_()), ("dt_row", pa.int64())])),
+}
 VIEWS = (
     "samples", "sensors", "annotations", "detection_entries", "detections", "detections_2d",
     "fused", "fusion_provenance", "evaluations", "evaluation_class_ranges", *EVAL_TABLES,
-    "runs", "run_stages",
+    *AV2_EVAL_TABLES, "runs", "run_stages",
     "run_methods", "metrics", "calibration_params", "taxonomy",
 )
 #: The score domains an entry may declare, and the one of a manifest that declares none (those
@@ -161,6 +181,7 @@ _EVALUATION_SCHEMA = pa.schema([
     ("dist_th_tp", pa.float64()),
     ("mean_ap", pa.float64()),
     ("nd_score", pa.float64()),
+    ("cds", pa.float64()),
 ])
 _CALIBRATION_SCHEMA = pa.schema([
     ("calibration_key", pa.string()),
@@ -405,20 +426,27 @@ def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store,
     rows = []
     ranges = []
     folders = []
+    av2_folders = []
     for folder in _visible(store.root / "evaluations", scope):
         summary = _read_json(folder / "metrics_summary.json")
         if summary is None:
             continue
-        folders.append(folder)
+        if is_av2_summary(summary):  # per-box tables in av2's layout: the av2_eval_* views
+            av2_folders.append(folder)
+        else:
+            folders.append(folder)
         cfg = summary.get("cfg") or {}
         class_range = cfg.get("class_range")
         if not isinstance(class_range, dict):
             class_range = {}
         ranges += [{"evaluation_key": folder.name, "class_name": str(c), "range_m": _float(r)}
                    for c, r in sorted(class_range.items())]
-        preset = summary.get("preset") or {}
+        preset = preset_info(summary)
         ds = summary.get("dataset") or {}
         version = preset.get("version")
+        # an AV2 preset's summary: av2's mean AP and CDS under "average"
+        got = summary.get("average")
+        average: dict[str, Any] = got if isinstance(got, dict) else {}
         rows.append({
             "evaluation_key": folder.name,
             "preset": _opt_str(preset.get("name")),
@@ -430,8 +458,9 @@ def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store,
             "min_recall": _float(cfg.get("min_recall")),
             "min_precision": _float(cfg.get("min_precision")),
             "dist_th_tp": _float(cfg.get("dist_th_tp")),
-            "mean_ap": _float(summary.get("mean_ap")),
+            "mean_ap": _float(summary.get("mean_ap", average.get("AP"))),
             "nd_score": _float(summary.get("nd_score")),
+            "cds": _float(average.get("CDS")),
         })
     _load_table(con, "evaluations", pa.Table.from_pylist(rows, schema=_EVALUATION_SCHEMA))
     _load_table(con, "evaluation_class_ranges",
@@ -443,6 +472,10 @@ def _register_evaluations(con: duckdb.DuckDBPyConnection, store: Store,
             for f in folders if (f / f"{table}.parquet").is_file()
         ]
         _files_view(con, view, files, extra, schema_of(table), reads)
+    for view, (name, schema) in AV2_EVAL_TABLES.items():
+        files = [(f / f"{name}.parquet", {"evaluation_key": f.name})
+                 for f in av2_folders if (f / f"{name}.parquet").is_file()]
+        _files_view(con, view, files, extra, schema, reads)
 
 
 def _calibration_rows(store: Store) -> list[dict[str, Any]]:

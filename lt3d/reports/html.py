@@ -76,6 +76,7 @@ from lt3d.errors import InputError, LT3DError
 from lt3d.io.parquet import read_table
 from lt3d.io.store import Store, in_split, staged_dir
 from lt3d.pipeline.registry import Registry
+from lt3d.pipeline.summary import is_av2_summary, preset_info
 from lt3d.reports import gallery, plots
 from lt3d.reports.sensors import NO_IMAGES, has_images
 from lt3d.taxonomy import GROUPS
@@ -226,13 +227,28 @@ class MethodData:
     summary: Mapping[str, Any] | None
 
     def table(self, name: str) -> pa.Table | None:
-        """``<name>.parquet`` of the evaluation (validated), or None when absent."""
+        """``<name>.parquet`` of the evaluation (validated), or None when absent.
+
+        An AV2 preset's evaluation writes its per-box tables in its own layout: a table that is
+        not the lt3d one of that name counts as absent there (the sections say so).
+        """
         path = self.eval_dir / f"{name}.parquet"
-        return read_table(path, name) if path.is_file() else None
+        if not path.is_file():
+            return None
+        if self.summary is not None and is_av2_summary(self.summary):
+            try:
+                return read_table(path, name)
+            except LT3DError:
+                return None
+        return read_table(path, name)
 
 
 class _Metrics:
-    """The run's ``run_metrics`` rows of one preset, by key."""
+    """The run's ``run_metrics`` rows of one preset, by key.
+
+    ``av2``: the preset is an AV2 one (its rows have ``cds``, no ``nds``;
+    :func:`lt3d.pipeline.registry.flatten_av2_summary`).
+    """
 
     def __init__(self, table: pa.Table, preset: str) -> None:
         self.values: dict[tuple[Any, ...], float] = {}
@@ -240,6 +256,8 @@ class _Metrics:
             key = (r["method"], r["metric"], r["class_name"], r["group_name"], r["lca"],
                    r["dist_th_m"])
             self.values[key] = float(r["value"])
+        metrics = {k[1] for k in self.values}
+        self.av2 = "cds" in metrics and "nds" not in metrics
 
     def get(self, method: str, metric: str, *, cls: str | None = None, group: str | None = None,
             lca: int | None = None, dist: float | None = None) -> float:
@@ -252,13 +270,22 @@ class _Metrics:
         """
         groups = tuple(float("nan") if g in empty else self.get(method, "group_map", group=g,
                                                                   lca=0) for g in GROUPS)
+        if self.av2:  # All: av2's mean AP; LCA 1 and 2: the hierarchy's means; CDS for NDS
+            return (self._group_or_map(method, 0), *groups, self._group_or_map(method, 1),
+                    self._group_or_map(method, 2), self.get(method, "cds", lca=0))
         return (self.get(method, "group_map", group="All", lca=0), *groups,
                 self.get(method, "group_map", group="All", lca=1),
                 self.get(method, "group_map", group="All", lca=2),
                 self.get(method, "nds"))
 
+    def _group_or_map(self, method: str, lca: int) -> float:
+        v = self.get(method, "group_map", group="All", lca=lca)
+        return v if math.isfinite(v) else self.get(method, "map", lca=lca)
+
     def official_row(self, method: str) -> tuple[float, float]:
-        """The preset's mean AP and NDS."""
+        """The preset's mean AP and NDS (CDS for an AV2 preset)."""
+        if self.av2:
+            return self.get(method, "map", lca=0), self.get(method, "cds", lca=0)
         return self.get(method, "map", lca=0), self.get(method, "nds")
 
 
@@ -445,6 +472,16 @@ def _presets(row: Mapping[str, Any]) -> list[str]:
     return [p for p in dict.fromkeys(ranked) if p in have]
 
 
+def preset_kind_of(m: Mapping[str, Any]) -> str:
+    """The kind (``nuscenes`` or ``av2``) of a run method's preset; ``nuscenes`` if unknown."""
+    from lt3d.metrics.presets import preset_kind
+
+    try:
+        return preset_kind(str(m["preset"]))
+    except LT3DError:
+        return "nuscenes"
+
+
 def _method_data(store: Store, m: Mapping[str, Any]) -> MethodData:
     d = store.root / "evaluations" / m["evaluation_key"]
     s = d / "metrics_summary.json"
@@ -460,7 +497,8 @@ def _load_run(store: Store, run: str) -> _Run:
         raise InputError(f"run {row['run_id']} has no evaluated method", record=row["run_id"],
                          field="run_methods")
     preset = presets[0]
-    note = "" if preset == PRESET else (
+    av2_run = any(preset_kind_of(m) == "av2" for m in row["methods"])
+    note = "" if preset == PRESET or av2_run else (
         f"The run has no {PRESET!r} evaluation; the tables show preset {preset!r}.")
     methods = [_method_data(store, m) for m in row["methods"] if m["preset"] == preset]
     summaries: dict[str, Mapping[str, Any]] = {}
@@ -472,11 +510,14 @@ def _load_run(store: Store, run: str) -> _Run:
                     summaries[p] = got
                     break
     summary = next((m.summary for m in methods if m.summary is not None), None)
-    classes: list[str] = list(summary["mean_dist_aps"]) if summary else []
-    groups: dict[str, str] = {}
-    for g in GROUPS:
-        for c in (summary or {}).get("groups", {}).get(g, {}).get("classes", []):
-            groups[str(c)] = g
+    if summary is not None and is_av2_summary(summary):
+        classes, groups = _av2_classes(summary)
+    else:
+        classes = list(summary["mean_dist_aps"]) if summary else []
+        groups = {}
+        for g in GROUPS:
+            for c in (summary or {}).get("groups", {}).get(g, {}).get("classes", []):
+                groups[str(c)] = g
     table = reg.metrics(row["run_id"])
     metrics = _Metrics(table, preset)
     others = {p: _Metrics(table, p) for p in presets[1:]}
@@ -487,15 +528,46 @@ def _load_run(store: Store, run: str) -> _Run:
                 others, summaries)
 
 
+def _av2_classes(summary: Mapping[str, Any]) -> tuple[list[str], dict[str, str]]:
+    """An AV2 summary's categories (in av2-lt3d order) and their frequency groups.
+
+    The groups where the summary lists them (``groups[G]["classes"]``, or ``group_of[C]`` as
+    the ``av2-lt3d`` evaluation writes them from the train logs' counts), else none: av2's own
+    preset has no groups.
+    """
+    from lt3d.taxonomy import load_taxonomy
+
+    cats = [str(c) for c in summary["categories"]]
+    order = {c: i for i, c in enumerate(load_taxonomy("av2-lt3d").classes)}
+    classes = sorted(cats, key=lambda c: (order.get(c, len(order)), c))
+    groups: dict[str, str] = {}
+    raw = summary.get("groups") or {}
+    for g in GROUPS:
+        entry = raw.get(g)
+        if isinstance(entry, Mapping):
+            for c in entry.get("classes") or ():
+                groups[str(c)] = g
+    for c, g in (summary.get("group_of") or {}).items():
+        if g in GROUPS and g in raw:
+            groups.setdefault(str(c), str(g))
+    return classes, groups
+
+
 def _gt_counts(store: Store, row: Mapping[str, Any], methods: Sequence[MethodData],
                classes: Sequence[str]) -> tuple[dict[str, int], str]:
     """GT boxes per class: the evaluated GT, else the dataset's annotations of the split."""
     for m in methods:
+        if m.summary is not None and is_av2_summary(m.summary):
+            got = _av2_gt_counts(m, classes)
+            if got is not None:
+                return got, (f"eval_gt.parquet of {m.method} (GT kept by the "
+                             f"{preset_info(m.summary).get('name')} filters)")
+            continue
         gt = m.table("eval_gt")
-        if gt is not None:
+        if gt is not None and "class_name" in gt.column_names:
             names = gt.column("class_name").to_numpy(zero_copy_only=False)
             got = _count(names, classes)
-            preset = (m.summary or {}).get("preset", {}).get("name", PRESET)
+            preset = preset_info(m.summary or {}).get("name", PRESET)
             return got, f"eval_gt.parquet of {m.method} (GT kept by the {preset} filters)"
     meta = next((m.summary for m in methods if m.summary is not None), None) or {}
     dataset = row.get("dataset") or meta.get("dataset", {}).get("name")
@@ -514,6 +586,21 @@ def _gt_counts(store: Store, row: Mapping[str, Any], methods: Sequence[MethodDat
     return {c: 0 for c in classes}, "no evaluated GT and no dataset"
 
 
+def _av2_gt_counts(m: MethodData, classes: Sequence[str]) -> dict[str, int] | None:
+    """The evaluated GT per class of an AV2 evaluation (its per-box ``eval_gt.parquet``)."""
+    import pyarrow.parquet as pq
+
+    path = m.eval_dir / "eval_gt.parquet"
+    if not path.is_file():
+        return None
+    try:
+        gt = pq.read_table(path, columns=["category", "is_evaluated"])
+    except (OSError, ValueError, KeyError, pa.ArrowException):
+        return None
+    kept = gt.filter(gt.column("is_evaluated"))
+    return _count(kept.column("category").to_numpy(zero_copy_only=False), classes)
+
+
 def _count(names: Any, classes: Sequence[str]) -> dict[str, int]:
     uniq, n = np.unique(np.asarray(names, dtype=object).astype(str), return_counts=True)
     got = dict(zip(uniq.tolist(), n.tolist(), strict=True))
@@ -526,7 +613,7 @@ def _run_context(r: _Run) -> tuple[tuple[str, str], ...]:
     ds = r.summary.get("dataset", {})
     presets = []
     for p in [r.preset, *r.others]:
-        info = r.summaries.get(p, {}).get("preset", {})
+        info = preset_info(r.summaries.get(p, {}))
         presets.append(f"{p} v{info.get('version', '?')} (hash {info.get('config_hash', 'n/a')})")
     return (("dataset", str(ds.get("name") or "")), ("fingerprint", str(ds.get("fingerprint")
                                                                         or "")),
@@ -622,19 +709,35 @@ def _method_section(r: _Run, prov: Mapping[str, Provenance]) -> list[Block]:
         blocks.append(Text(r.preset_note))
     empty = r.empty_groups()
     others = list(r.others)
-    cols = ("method", "detections", *METHOD_COLUMNS,
-            *(f"{preset_label(p)} {c}" for p in others for c in OTHER_PRESET_COLUMNS))
+    av2 = r.metrics.av2
+    cols = ("method", "detections", *_method_columns(av2),
+            *(f"{preset_label(p)} {c}" for p in others
+              for c in _other_columns(r.others[p].av2)))
     rows = tuple((m.method, prov[m.method].status,
                   *(pct(v) for v in r.metrics.method_row(m.method, empty)),
                   *(pct(v) for p in others for v in r.others[p].official_row(m.method)))
                  for m in r.methods)
     caption = (f"mAP in percent: All / Many / Medium / Few at LCA 0 and hierarchical mAP (All)"
-               f" at LCA 1 and 2, preset {r.preset}; NDS over the preset's classes.")
+               f" at LCA 1 and 2, preset {r.preset}; "
+               + ("CDS: av2's composite detection score (mean over the categories)."
+                  if av2 else "NDS over the preset's classes."))
     for p in others:
+        if r.others[p].av2:
+            caption += (f" {preset_label(p)} mAP / CDS: av2's mean AP and CDS of preset {p}"
+                        + (" (the official Argoverse 2 detection evaluation, 26 classes)."
+                           if p == "av2" else "."))
+            continue
         caption += (f" {preset_label(p)} mAP / NDS: the mean AP and NDS of preset {p}"
                     + (" (the official nuScenes detection protocol, 10 classes)."
                        if p == "nuscenes" else "."))
-    if empty:
+    if empty and av2 and not r.groups:
+        caption += (" n/a: Many / Medium / Few are undefined: av2-lt3d takes them from the"
+                    " train split's class counts, which this run's dataset does not hold.")
+    elif empty and av2:
+        caption += (f" n/a: {', '.join(g for g in GROUPS if g in empty)}: no class with GT in"
+                    " the evaluated split is in the group (av2-lt3d's groups come from the"
+                    " train split's class counts).")
+    elif empty:
         caption += (f" n/a: {', '.join(g for g in GROUPS if g in empty)} has no GT in the"
                     " evaluated split (its mean would be 0 by the devkit's convention).")
     caption += (f" detections: {SIMULATED} when a detector behind the method is simulated.")
@@ -645,6 +748,16 @@ def _method_section(r: _Run, prov: Mapping[str, Provenance]) -> list[Block]:
                         "mAP per frequency group and method"))
     blocks.append(RunPart("stages"))
     return blocks
+
+
+def _method_columns(av2: bool) -> tuple[str, ...]:
+    """:data:`METHOD_COLUMNS`, with CDS for NDS under an AV2 preset."""
+    return tuple("CDS" if av2 and c == "NDS" else c for c in METHOD_COLUMNS)
+
+
+def _other_columns(av2: bool) -> tuple[str, ...]:
+    """:data:`OTHER_PRESET_COLUMNS`, with CDS for NDS for an AV2 preset."""
+    return tuple("CDS" if av2 and c == "NDS" else c for c in OTHER_PRESET_COLUMNS)
 
 
 def _histogram_section(r: _Run) -> list[Block]:

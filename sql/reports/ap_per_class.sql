@@ -1,6 +1,6 @@
 -- ap_per_class: per-class AP of one method of one run at each LCA level: the mean over the
 -- matching thresholds (ap_mean, as the LT3D tables report it) and the AP at each threshold,
--- with the class's superclass and frequency group (nuscenes-lt3d taxonomy) and its number of
+-- with the class's superclass and frequency group (nuscenes-lt3d taxonomy; av2-lt3d for an AV2 run) and its number of
 -- evaluated GT boxes (eval_gt, after the evaluation's filters).
 -- Returns: class_name, superclass, group_name, num_gt, lca, ap_mean, ap_0_5m, ap_1_0m,
 --   ap_2_0m, ap_4_0m (one row per class and LCA level, by LCA then taxonomy order).
@@ -20,17 +20,34 @@ run_metrics as (
         and metric in ('ap', 'ap_mean')
 ),
 
+run_taxonomy as (
+    -- the run's taxonomy: av2-lt3d when its classes are AV2 ones, else nuscenes-lt3d
+    select case when count(*) > 0 then 'av2-lt3d' else 'nuscenes-lt3d' end as taxonomy
+    from taxonomy as t
+    inner join (select distinct class_name from run_metrics) as m on t.class_name = m.class_name
+    where t.taxonomy = 'av2-lt3d'
+),
+
 classes as (
     select class_name, superclass, group_name, class_order
     from taxonomy
-    where taxonomy = 'nuscenes-lt3d'
+    where taxonomy = (select taxonomy from run_taxonomy)
 ),
 
 gt_counts as (
-    select g.class_name, count(*) as num_gt
-    from eval_gt as g
-    inner join run_method as m on g.evaluation_key = m.evaluation_key
-    group by g.class_name
+    select class_name, count(*) as num_gt
+    from (
+        select g.class_name
+        from eval_gt as g
+        inner join run_method as m on g.evaluation_key = m.evaluation_key
+        union all
+        -- an AV2 preset's evaluated GT (av2's per-box table)
+        select g.category as class_name
+        from av2_eval_gt as g
+        inner join run_method as m on g.evaluation_key = m.evaluation_key
+        where g.is_evaluated
+    )
+    group by class_name
 ),
 
 -- steps ------------------------------------------------------------------------------------

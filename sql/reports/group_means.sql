@@ -11,10 +11,20 @@ group_metrics as (
     where run_id = $run_id and preset = $preset and metric = 'group_map'
 ),
 
+run_taxonomy as (
+    -- the run's taxonomy: av2-lt3d when its classes are AV2 ones, else nuscenes-lt3d
+    select case when count(*) > 0 then 'av2-lt3d' else 'nuscenes-lt3d' end as taxonomy
+    from taxonomy as t
+    inner join (
+        select distinct class_name from metrics where run_id = $run_id and preset = $preset
+    ) as m on t.class_name = m.class_name
+    where t.taxonomy = 'av2-lt3d'
+),
+
 classes as (
     select class_name, group_name
     from taxonomy
-    where taxonomy = 'nuscenes-lt3d'
+    where taxonomy = (select taxonomy from run_taxonomy)
 ),
 
 -- steps ------------------------------------------------------------------------------------

@@ -16,10 +16,19 @@ b as (
     where run_id = $run_b and metric = 'ap_mean'
 ),
 
+run_taxonomy as (
+    -- the runs' taxonomy: av2-lt3d when their classes are AV2 ones, else nuscenes-lt3d
+    select case when count(*) > 0 then 'av2-lt3d' else 'nuscenes-lt3d' end as taxonomy
+    from taxonomy as t
+    inner join (select class_name from a union select class_name from b) as m
+        on t.class_name = m.class_name
+    where t.taxonomy = 'av2-lt3d'
+),
+
 classes as (
     select class_name, group_name, class_order
     from taxonomy
-    where taxonomy = 'nuscenes-lt3d'
+    where taxonomy = (select taxonomy from run_taxonomy)
 ),
 
 -- steps ------------------------------------------------------------------------------------

@@ -2,6 +2,8 @@
 
 * :mod:`~lt3d.detections.formats.nusc`: nuScenes submission JSON (3D): import through the one
   reader of the format (:mod:`lt3d.io.submission`, shared with ``lt3d evaluate``), export.
+* :mod:`~lt3d.detections.formats.av2`: AV2 box tables (``.feather``, ego frame; 3D): import,
+  export.
 * :mod:`~lt3d.detections.formats.coco`: COCO results JSON (2D): import, export.
 * :mod:`~lt3d.detections.formats.txt`: the reference code's per-image text files (2D): import.
 * :mod:`~lt3d.detections.formats.images`: what the 2D formats share (camera images, image and
@@ -14,6 +16,7 @@ on error. Exports are written atomically; the same table gives the same bytes; i
 -> import gives the same table.
 """
 
+from lt3d.detections.formats.av2 import read_av2, write_av2
 from lt3d.detections.formats.coco import coco_bytes, read_coco, write_coco
 from lt3d.detections.formats.common import canonical_order, check_output_file
 from lt3d.detections.formats.images import default_categories, load_categories, load_image_list
@@ -29,7 +32,7 @@ from lt3d.detections.formats.nusc import (
 from lt3d.detections.formats.txt import read_txt
 
 #: The formats ``lt3d detections import`` reads.
-FORMATS = ("nusc", "coco", "txt")
+FORMATS = ("nusc", "coco", "txt", "av2")
 
 __all__ = [
     "FORMATS",
@@ -43,10 +46,12 @@ __all__ = [
     "load_categories",
     "load_image_list",
     "nusc_bytes",
+    "read_av2",
     "read_coco",
     "read_nusc",
     "read_nusc_file",
     "read_txt",
+    "write_av2",
     "write_coco",
     "write_nusc",
 ]

@@ -35,7 +35,8 @@ def _scores_check(store: Path) -> Any:
 
 def test_imports_record_their_format_domain(tmp_path: Path, world: Any,
                                             submission: Callable[..., dict[str, Any]]) -> None:
-    assert FORMAT_SCORE_DOMAINS == {"nusc": "[0, 1]", "coco": "real", "txt": "[0, 1]"}
+    assert FORMAT_SCORE_DOMAINS == {"nusc": "[0, 1]", "coco": "real", "txt": "[0, 1]",
+                                    "av2": "[0, 1]"}
     store = world.copy_into(tmp_path / "store").root
     cache = DetectionCache(store)
     src = tmp_path / "nusc.json"

@@ -84,7 +84,9 @@ def test_cache_and_cli(world: Path) -> None:
     assert bad.exit_code == 2 and "unknown detector" in bad.output
     with pytest.raises(UnknownName):
         get_detector("nope")
-    assert set(DETECTORS) == {"sim-lidar", "sim-camera-2d", "sim-camera-3d", "hog-people"}
+    assert set(DETECTORS) == {"sim-lidar", "sim-camera-2d", "sim-camera-3d", "hog-people",
+                              "centerpoint-lt3d", "centernet-2d", "onnx-2d", "torchscript-2d",
+                              "torchvision-2d"}
 
 
 def test_hog_reproduces_real_opencv_output(tmp_path: Path) -> None:

@@ -23,7 +23,7 @@ from lt3d.errors import InputError
 from lt3d.fusion import PROVENANCE, fuse, load_preset
 from lt3d.fusion.camera3d import camera_3d_as_2d
 from lt3d.fusion.inflate import inflate_boxes
-from lt3d.fusion.points import read_pcd_bin
+from lt3d.fusion.points import read_pcd_bin, read_points
 from lt3d.fusion.run import run_fuse
 from lt3d.io.ingest.nuscenes import ingest_nuscenes
 from lt3d.io.parquet import conform
@@ -297,6 +297,24 @@ def test_read_pcd_bin(tmp_path: Path) -> None:
     assert e.value.record == "s0" and e.value.file == str(bad)
     with pytest.raises(InputError, match="cannot read"):
         read_pcd_bin(tmp_path / "missing.pcd.bin")
+
+
+def test_read_points_by_encoding(tmp_path: Path) -> None:
+    """An AV2 sweep (``.feather``, float16 x, y, z in the ego frame) is read by its suffix."""
+    import pyarrow.feather as feather
+
+    xyz = np.array([[1.5, -2.25, 0.5], [10.0, 3.0, -1.0]], dtype=np.float16)
+    feather.write_feather(pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+                                    "intensity": np.array([3, 4], dtype=np.uint8)}),
+                          tmp_path / "315.feather")
+    assert read_points(tmp_path / "315.feather") == pytest.approx(xyz.astype(np.float64))
+    nusc = tmp_path / "a.pcd.bin"
+    nusc.write_bytes(np.arange(10, dtype=np.float32).tobytes())
+    assert read_points(nusc) == pytest.approx(np.array([[0.0, 1.0, 2.0], [5.0, 6.0, 7.0]]))
+    (tmp_path / "bad.feather").write_bytes(b"not arrow")
+    with pytest.raises(InputError, match="AV2 sweep feather") as e:
+        read_points(tmp_path / "bad.feather", record="s1")
+    assert e.value.record == "s1"
 
 
 SPLIT = "mini_val"

@@ -11,7 +11,8 @@ from lt3d.fusion.late_fusion import bayes_fuse, score_logit, sigmoid
 
 def test_shipped_presets() -> None:
     assert set(available_presets()) == {
-        "mmlf", "mmlf-reference", "mmf", "agreement-only", "lidar-only", "mmlf-3d", "mmf-av2"}
+        "mmlf", "mmlf-reference", "mmf", "agreement-only", "lidar-only", "mmlf-3d", "mmf-av2",
+        "mmlf-av2"}
     paper = load_preset("mmlf")
     assert (paper.w, paper.iou_threshold, paper.calibration) == (0.4, 0.5, "temperature")
     assert paper.class_value("tau_2d", "child") == 1.0
@@ -29,7 +30,12 @@ def test_shipped_presets() -> None:
     assert not {"car", "adult", "traffic_cone", "barrier"} & set(mmf.mmf_classes)
     for name in available_presets():
         assert load_preset(name).description and load_preset(name).provenance
-    assert len({load_preset(n).config_hash() for n in available_presets()}) == 7
+    assert len({load_preset(n).config_hash() for n in available_presets()}) == 8
+    av2 = load_preset("mmlf-av2")  # the paper's MMLF for the 26 AV2 classes
+    assert av2.taxonomy == "av2-lt3d" and paper.taxonomy == "nuscenes-lt3d"
+    same = ("w", "iou_threshold", "calibration", "projection_rule", "disagreement",
+            "not_projected", "default_tau", "default_prior")
+    assert [getattr(av2, k) for k in same] == [getattr(paper, k) for k in same]
 
 
 def test_overrides() -> None:
