@@ -29,10 +29,10 @@ import numpy.typing as npt
 import pyarrow as pa
 
 from lt3d.errors import InputError
+from lt3d.io.av2.feather import KIND_TYPES, kind_ok
 
 #: Column kinds: ``int`` (int64), ``float`` (float64), ``str`` (string).
 Spec = Sequence[tuple[str, str]]
-_TYPES = {"int": pa.int64(), "float": pa.float64(), "str": pa.string()}
 
 #: The box geometry columns, in av2's order (``ORDERED_CUBOID_COL_NAMES``).
 GEOMETRY = ("tx_m", "ty_m", "tz_m", "length_m", "width_m", "height_m", "qw", "qx", "qy", "qz")
@@ -79,17 +79,6 @@ def _read(path: Path) -> pa.Table:
 _WANT = {"int": "an integer", "float": "a floating-point", "str": "a string"}
 
 
-def _kind_ok(kind: str, t: pa.DataType) -> bool:
-    if pa.types.is_dictionary(t):
-        return kind == "str" and bool(pa.types.is_string(t.value_type)
-                                      or pa.types.is_large_string(t.value_type))
-    if kind == "int":
-        return bool(pa.types.is_integer(t))
-    if kind == "float":
-        return bool(pa.types.is_floating(t) or pa.types.is_integer(t))
-    return bool(pa.types.is_string(t) or pa.types.is_large_string(t))
-
-
 def _first(mask: npt.NDArray[np.bool_]) -> int | None:
     hits = np.flatnonzero(mask)
     return int(hits[0]) if len(hits) else None
@@ -127,14 +116,14 @@ def validate_av2_boxes(table: pa.Table, kind: Literal["dts", "gts"], origin: str
                          f"has {table.column_names})", file=origin, field=missing[0])
     for name, k in spec:
         col = table.column(name)
-        if not _kind_ok(k, col.type):
+        if not kind_ok(k, col.type):
             raise InputError(f"expected {_WANT[k]} column, got {col.type}", file=origin,
                              field=name)
         if col.null_count:
             row = _first(~np.asarray(col.is_valid().to_numpy(zero_copy_only=False), bool))
             raise InputError("expected a value, got null", file=origin, record=f"row {row}",
                              field=name)
-        target = _TYPES[k]
+        target = KIND_TYPES[k]
         if col.type != target:
             try:
                 col = col.cast(target, safe=True)

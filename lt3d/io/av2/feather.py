@@ -56,10 +56,12 @@ INTRINSICS: Spec = (
 DETECTIONS: Spec = (*_BOX, ("score", "float"), ("log_id", "str"), ("timestamp_ns", "int"),
                     ("category", "str"))
 
-_KIND_TYPES = {"int": pa.int64(), "float": pa.float64(), "str": pa.string()}
+#: The canonical Arrow type of each column kind.
+KIND_TYPES = {"int": pa.int64(), "float": pa.float64(), "str": pa.string()}
 
 
-def _kind_ok(kind: str, t: pa.DataType) -> bool:
+def kind_ok(kind: str, t: pa.DataType) -> bool:
+    """Whether an Arrow type holds a column of this kind (``int``, ``float`` or ``str``)."""
     if pa.types.is_dictionary(t):
         return kind == "str" and bool(pa.types.is_string(t.value_type)
                                       or pa.types.is_large_string(t.value_type))
@@ -107,14 +109,14 @@ def validate(table: pa.Table, spec: Spec, origin: str) -> pa.Table:
                          f"has {table.column_names})", file=origin, field=missing[0])
     for name, kind in spec:
         col = table.column(name)
-        if not _kind_ok(kind, col.type):
+        if not kind_ok(kind, col.type):
             want = {"int": "an integer", "float": "a floating-point", "str": "a string"}[kind]
             raise InputError(f"expected {want} column, got {col.type}", file=origin, field=name)
         if col.null_count:
             row = _first(~np.asarray(col.is_valid().to_numpy(zero_copy_only=False)))
             raise InputError("expected a value, got null", file=origin, record=f"row {row}",
                              field=name)
-        target = _KIND_TYPES[kind]
+        target = KIND_TYPES[kind]
         if col.type != target:
             try:
                 col = col.cast(target, safe=True)
