@@ -17,8 +17,11 @@ $(STAMP): pyproject.toml
 # The main job: the shipped `synth` benchmark (synthetic world, simulated detectors) through the
 # Prefect flow; it ends with the method table and the report's path. A second `make demo`
 # takes everything from the cache.
+# Then `synth-learned`: the same world with lt3d's shipped learned LiDAR and 2D detectors (real
+# CPU inference; one ingest serves both).
 demo: $(STAMP)
 	LT3D_LOG_LEVEL=WARNING $(BIN)/lt3d benchmark synth --store $(STORE)
+	LT3D_LOG_LEVEL=WARNING $(BIN)/lt3d benchmark synth-learned --store $(STORE)
 
 lint: $(STAMP)
 	$(BIN)/ruff check lt3d flows tests bench scripts
