@@ -246,20 +246,26 @@ def synth(
 
         raise _fail(InputError(f"expected nuscenes or av2, got {format_!r}", field="--format"))
     pool = ProcessPoolExecutor(workers) if workers > 1 else None
-    if format_ == "av2":
-        from lt3d.synth.av2 import generate_av2
+    mapper = None if pool is None else (lambda fn, jobs: pool.map(fn, jobs))
+    try:
+        if format_ == "av2":
+            from lt3d.synth.av2 import generate_av2
 
-        try:
             summary = generate_av2(dataroot, logs=scenes, sweeps_per_log=samples_per_scene,
                                    seed=seed, val_logs=val_scenes, metadata_only=metadata_only,
-                                   instances_per_log=instances_per_scene,
-                                   log_map=None if pool is None else (
-                                       lambda fn, jobs: pool.map(fn, jobs)))
-        except (LT3DError, ValueError, FileExistsError) as exc:
-            raise _fail(exc) from None
-        finally:
-            if pool is not None:
-                pool.shutdown()
+                                   instances_per_log=instances_per_scene, log_map=mapper)
+        else:
+            from lt3d.synth import generate
+
+            summary = generate(dataroot, scenes=scenes, samples_per_scene=samples_per_scene,
+                               seed=seed, val_scenes=val_scenes, metadata_only=metadata_only,
+                               instances_per_scene=instances_per_scene, scene_map=mapper)
+    except (LT3DError, ValueError, FileExistsError) as exc:
+        raise _fail(exc) from None
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    if format_ == "av2":
         n_ann = sum(summary["counts"]["annotations_per_category"].values())
         console.print(
             f"synthetic Argoverse 2 world (simulated, seed {seed}"
@@ -267,19 +273,6 @@ def synth(
             + f") written to {dataroot}: logs {len(summary['logs'])}, sweeps "
             + f"{len(summary['logs']) * samples_per_scene}, annotations {n_ann}")
         return
-    from lt3d.synth import generate
-
-    try:
-        summary = generate(dataroot, scenes=scenes, samples_per_scene=samples_per_scene,
-                           seed=seed, val_scenes=val_scenes, metadata_only=metadata_only,
-                           instances_per_scene=instances_per_scene,
-                           scene_map=None if pool is None else (
-                               lambda fn, jobs: pool.map(fn, jobs)))
-    except (LT3DError, ValueError, FileExistsError) as exc:
-        raise _fail(exc) from None
-    finally:
-        if pool is not None:
-            pool.shutdown()
     tables = summary.get("counts", {}).get("tables", {})
     console.print(
         f"synthetic world (simulated, seed {seed}"

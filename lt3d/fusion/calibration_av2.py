@@ -38,7 +38,7 @@ import pyarrow.compute as pc
 from lt3d.detections.cache import CacheEntry
 from lt3d.fusion import api
 from lt3d.fusion.calibration_inputs import fuse_tables, open_entries
-from lt3d.fusion.calibration_search import _Matched
+from lt3d.fusion.calibration_search import _Matched, detected_classes
 from lt3d.fusion.params import resolve_params
 from lt3d.io.store import Dataset, Store
 from lt3d.metrics.av2.config import Av2Preset, load_av2_preset
@@ -236,14 +236,7 @@ class Av2Scorer:
     def has_detections(self, cls: str) -> bool:
         """Whether some sample with LiDAR rows has a LiDAR or camera detection of ``cls``."""
         if self._present is None:
-            inp = self.inputs
-            found = set(pc.unique(inp.lidar.column("class_name")).to_pylist())
-            if inp.camera is not None:
-                cam = inp.camera.filter(pc.is_in(
-                    inp.camera.column("sample_token"),
-                    value_set=pc.unique(inp.lidar.column("sample_token"))))
-                found |= set(pc.unique(cam.column("class_name")).to_pylist())
-            self._present = found
+            self._present = detected_classes(self.inputs.lidar, self.inputs.camera)
         return cls in self._present
 
     def class_ap(self, params: Mapping[str, Any], cls: str) -> float:

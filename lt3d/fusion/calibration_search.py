@@ -79,6 +79,16 @@ class _Matched:
         return f.score, f.class_code
 
 
+def detected_classes(lidar: pa.Table, camera: pa.Table | None) -> set[str]:
+    """The classes of the LiDAR detections and of the camera ones of samples with LiDAR rows."""
+    found = set(pc.unique(lidar.column("class_name")).to_pylist())
+    if camera is not None:
+        cam = camera.filter(pc.is_in(camera.column("sample_token"),
+                                     value_set=pc.unique(lidar.column("sample_token"))))
+        found |= set(pc.unique(cam.column("class_name")).to_pylist())
+    return found
+
+
 class Scorer:
     """Scores candidate parameters: one class's LCA0 AP, or the mean LCA0 AP of all classes.
 
@@ -225,13 +235,7 @@ class Scorer:
             if not self.same_taxonomy:
                 self._present = set(inp.preset.class_names) if inp.lidar.num_rows else set()
             else:
-                found = set(pc.unique(inp.lidar.column("class_name")).to_pylist())
-                if inp.camera is not None:
-                    cam = inp.camera.filter(pc.is_in(
-                        inp.camera.column("sample_token"),
-                        value_set=pc.unique(inp.lidar.column("sample_token"))))
-                    found |= set(pc.unique(cam.column("class_name")).to_pylist())
-                self._present = found
+                self._present = detected_classes(inp.lidar, inp.camera)
         return cls in self._present
 
     def class_ap(self, params: Mapping[str, Any], cls: str) -> float:

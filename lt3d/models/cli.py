@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import shlex
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -67,13 +68,7 @@ def train_lidar_cmd(
                            threads=threads)
     except (LT3DError, ValueError) as exc:
         raise _fail(exc) from None
-    losses = ", ".join(f"{k} {v:.4f}" for k, v in card.final_losses.items())
-    console.print(f"{card.name}: {card.epochs} epochs in {time.perf_counter() - t0:.0f} s; "
-                  f"final {losses}", highlight=False)
-    if card.val_metrics:
-        console.print(f"validation on {card.val_split}: mAP_2m "
-                      f"{card.val_metrics.get('mAP_2m', float('nan')):.4f}", highlight=False)
-    console.print(f"checkpoint: {out} (sha256 {card.weights_sha256[:16]}...)", highlight=False)
+    _report(card, out, t0, lambda m: f"mAP_2m {m.get('mAP_2m', float('nan')):.4f}")
 
 
 @app.command("camera-2d")
@@ -103,10 +98,15 @@ def train_camera_2d_cmd(
                                                 store=store))
     except (LT3DError, ValueError) as exc:
         raise _fail(exc) from None
+    _report(card, out, t0, lambda m: f"mAP {m['map']:.4f}, AP50 {m['map50']:.4f}")
+
+
+def _report(card: Any, out: Path, t0: float, metrics: Callable[[dict[str, Any]], str]) -> None:
+    """The lines a training command ends with: losses, validation metrics, the checkpoint."""
     losses = ", ".join(f"{k} {v:.4f}" for k, v in card.final_losses.items())
     console.print(f"{card.name}: {card.epochs} epochs in {time.perf_counter() - t0:.0f} s; "
                   f"final {losses}", highlight=False)
     if card.val_metrics:
-        console.print(f"validation on {card.val_split}: mAP {card.val_metrics['map']:.4f}, "
-                      f"AP50 {card.val_metrics['map50']:.4f}", highlight=False)
+        console.print(f"validation on {card.val_split}: {metrics(card.val_metrics)}",
+                      highlight=False)
     console.print(f"checkpoint: {out} (sha256 {card.weights_sha256[:16]}...)", highlight=False)

@@ -20,16 +20,15 @@ and atomically (a temporary file renamed over the target).
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
-import numpy.typing as npt
 import pyarrow as pa
 
 from lt3d.errors import InputError
-from lt3d.io.av2.feather import KIND_TYPES, kind_ok
+from lt3d.io.av2.feather import first, first_where, validate
 
 #: Column kinds: ``int`` (int64), ``float`` (float64), ``str`` (string).
 Spec = Sequence[tuple[str, str]]
@@ -76,33 +75,14 @@ def _read(path: Path) -> pa.Table:
                          file=str(path)) from None
 
 
-_WANT = {"int": "an integer", "float": "a floating-point", "str": "a string"}
-
-
-def _first(mask: npt.NDArray[np.bool_]) -> int | None:
-    hits = np.flatnonzero(mask)
-    return int(hits[0]) if len(hits) else None
-
-
-def _first_where(col: pa.Array | pa.ChunkedArray,
-                 bad: Callable[[npt.NDArray[Any]], npt.NDArray[np.bool_]]) -> int | None:
-    """The first row where ``bad`` holds, chunk by chunk (no copy of the whole column)."""
-    chunks = col.chunks if isinstance(col, pa.ChunkedArray) else [col]
-    offset = 0
-    for chunk in chunks:
-        row = _first(bad(chunk.to_numpy(zero_copy_only=False)))
-        if row is not None:
-            return offset + row
-        offset += len(chunk)
-    return None
 
 
 def validate_av2_boxes(table: pa.Table, kind: Literal["dts", "gts"], origin: str) -> pa.Table:
     """``table`` validated as an AV2 box table of ``kind`` (module docstring), canonical types.
 
-    One pass per column, chunk by chunk (a memory-mapped file is not copied): the same rules
-    as :func:`lt3d.io.av2.feather.validate` (every column present and of its kind, no null,
-    finite floats), plus the box rules of the module docstring.
+    :func:`lt3d.io.av2.feather.validate` (every column present and of its kind, no null,
+    finite floats; chunk by chunk, a memory-mapped file is not copied), then the box rules of
+    the module docstring.
 
     Raises:
         InputError: naming ``origin``, the row and the field.
@@ -110,43 +90,18 @@ def validate_av2_boxes(table: pa.Table, kind: Literal["dts", "gts"], origin: str
     if kind not in ("dts", "gts"):
         raise ValueError(f"kind must be 'dts' or 'gts', got {kind!r}")
     spec = DTS_SPEC if kind == "dts" else GTS_SPEC
-    missing = [c for c, _ in spec if c not in table.column_names]
-    if missing:
-        raise InputError(f"expected columns {[c for c, _ in spec]}, missing {missing} (the file "
-                         f"has {table.column_names})", file=origin, field=missing[0])
-    for name, k in spec:
-        col = table.column(name)
-        if not kind_ok(k, col.type):
-            raise InputError(f"expected {_WANT[k]} column, got {col.type}", file=origin,
-                             field=name)
-        if col.null_count:
-            row = _first(~np.asarray(col.is_valid().to_numpy(zero_copy_only=False), bool))
-            raise InputError("expected a value, got null", file=origin, record=f"row {row}",
-                             field=name)
-        target = KIND_TYPES[k]
-        if col.type != target:
-            try:
-                col = col.cast(target, safe=True)
-            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
-                raise InputError(f"expected values that fit {target}, got {exc}", file=origin,
-                                 field=name) from None
-            table = table.set_column(table.schema.get_field_index(name), name, col)
-        if k == "float":
-            row = _first_where(col, lambda v: ~np.isfinite(v))
-            if row is not None:
-                raise InputError(f"expected a finite number, got {col[row].as_py()!r}",
-                                 file=origin, record=f"row {row}", field=name)
-    zero = _first_where(table.column("qw"), lambda v: v == 0.0)
+    table = validate(table, spec, origin, combine=False)
+    zero = first_where(table.column("qw"), lambda v: v == 0.0)
     if zero is not None:  # only then the four columns are compared
         q = [table.column(c).to_numpy() for c in ("qw", "qx", "qy", "qz")]
-        row = _first((q[0] == 0.0) & (q[1] == 0.0) & (q[2] == 0.0) & (q[3] == 0.0))
+        row = first((q[0] == 0.0) & (q[1] == 0.0) & (q[2] == 0.0) & (q[3] == 0.0))
         if row is not None:
             raise InputError("expected a quaternion (qw, qx, qy, qz) of non-zero norm, got "
                              "all 0", file=origin, record=f"row {row}", field="qw")
     _check_categories(table.column("category"), origin)
     if kind == "gts":
         pts = table.column("num_interior_pts")
-        row = _first_where(pts, lambda v: v < 0)
+        row = first_where(pts, lambda v: v < 0)
         if row is not None:
             raise InputError(f"expected a count >= 0, got {pts[row].as_py()}", file=origin,
                              record=f"row {row}", field="num_interior_pts")
@@ -164,7 +119,7 @@ def _check_categories(col: pa.Array | pa.ChunkedArray, origin: str) -> None:
     bad = [i for i, v in enumerate(enc.dictionary.to_pylist()) if v not in known]
     if bad:
         codes = enc.indices.to_numpy(zero_copy_only=False)
-        row = _first(np.isin(codes, bad))
+        row = first(np.isin(codes, bad))
         raise InputError(f"expected one of AV2's annotation categories, got "
                          f"{col[row].as_py()!r}", file=origin, record=f"row {row}",
                          field="category")

@@ -12,10 +12,12 @@ they are. Each failure is an :class:`~lt3d.errors.InputError` naming the file, t
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 
@@ -72,9 +74,23 @@ def kind_ok(kind: str, t: pa.DataType) -> bool:
     return bool(pa.types.is_string(t) or pa.types.is_large_string(t))
 
 
-def _first(mask: np.ndarray) -> int | None:
+def first(mask: npt.NDArray[np.bool_]) -> int | None:
+    """The first row where ``mask`` holds, None if none."""
     hits = np.flatnonzero(mask)
     return int(hits[0]) if len(hits) else None
+
+
+def first_where(col: pa.Array | pa.ChunkedArray,
+                bad: Callable[[npt.NDArray[Any]], npt.NDArray[np.bool_]]) -> int | None:
+    """The first row where ``bad`` holds, chunk by chunk (no copy of the whole column)."""
+    chunks = col.chunks if isinstance(col, pa.ChunkedArray) else [col]
+    offset = 0
+    for chunk in chunks:
+        row = first(bad(chunk.to_numpy(zero_copy_only=False)))
+        if row is not None:
+            return offset + row
+        offset += len(chunk)
+    return None
 
 
 def read_feather(path: Path, spec: Spec, what: str) -> pa.Table:
@@ -97,8 +113,12 @@ def read_feather(path: Path, spec: Spec, what: str) -> pa.Table:
     return validate(table, spec, str(path))
 
 
-def validate(table: pa.Table, spec: Spec, origin: str) -> pa.Table:
+def validate(table: pa.Table, spec: Spec, origin: str, *, combine: bool = True) -> pa.Table:
     """``table`` checked against ``spec``, its spec columns cast to canonical types.
+
+    Every column present and of its kind, no null, finite floats; one pass per column, chunk by
+    chunk. ``combine``: each spec column is made one chunk (else a memory-mapped file's chunks
+    are kept, not copied).
 
     Raises:
         InputError: as :func:`read_feather`.
@@ -113,7 +133,7 @@ def validate(table: pa.Table, spec: Spec, origin: str) -> pa.Table:
             want = {"int": "an integer", "float": "a floating-point", "str": "a string"}[kind]
             raise InputError(f"expected {want} column, got {col.type}", file=origin, field=name)
         if col.null_count:
-            row = _first(~np.asarray(col.is_valid().to_numpy(zero_copy_only=False)))
+            row = first(~np.asarray(col.is_valid().to_numpy(zero_copy_only=False)))
             raise InputError("expected a value, got null", file=origin, record=f"row {row}",
                              field=name)
         target = KIND_TYPES[kind]
@@ -123,14 +143,15 @@ def validate(table: pa.Table, spec: Spec, origin: str) -> pa.Table:
             except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
                 raise InputError(f"expected values that fit {target}, got {exc}", file=origin,
                                  field=name) from None
+            table = table.set_column(table.schema.get_field_index(name), name, col)
         if kind == "float":
-            values = col.to_numpy()
-            row = _first(~np.isfinite(values))
+            row = first_where(col, lambda v: ~np.isfinite(v))
             if row is not None:
-                raise InputError(f"expected a finite number, got {values[row]!r}", file=origin,
-                                 record=f"row {row}", field=name)
-        table = table.set_column(table.schema.get_field_index(name), name,
-                                 col.combine_chunks() if col.num_chunks != 1 else col)
+                raise InputError(f"expected a finite number, got {col[row].as_py()!r}",
+                                 file=origin, record=f"row {row}", field=name)
+        if combine and isinstance(col, pa.ChunkedArray) and col.num_chunks != 1:
+            table = table.set_column(table.schema.get_field_index(name), name,
+                                     col.combine_chunks())
     return table
 
 
@@ -143,7 +164,7 @@ def check_unit_quaternions(table: pa.Table, origin: str, tol: float = 1e-3,
     """
     q = np.column_stack([table.column(prefix + c).to_numpy() for c in ("qw", "qx", "qy", "qz")])
     norm = np.sqrt(np.sum(q * q, axis=1)) if len(q) else np.zeros(0)
-    row = _first(np.abs(norm - 1.0) > tol)
+    row = first(np.abs(norm - 1.0) > tol)
     if row is not None:
         raise InputError(f"expected a unit quaternion (norm 1 within {tol}), got norm "
                          f"{norm[row]!r}", file=origin, record=f"row {row}", field=prefix + "qw")
@@ -157,7 +178,7 @@ def check_known(values: pa.Array | pa.ChunkedArray, known: Sequence[str], origin
         InputError: naming the file, the first such row and the field.
     """
     ok = pc.is_in(values, value_set=pa.array(list(known), pa.string()))
-    row = _first(~np.asarray(ok.to_numpy(zero_copy_only=False)))
+    row = first(~np.asarray(ok.to_numpy(zero_copy_only=False)))
     if row is not None:
         raise InputError(f"expected {what}, got {values[row].as_py()!r}", file=origin,
                          record=f"row {row}", field=field)
